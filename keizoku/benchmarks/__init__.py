@@ -1,0 +1,21 @@
+"""Benchmarks: ``keizoku bench NAME --json``. Each returns one flat-ish JSON-able dict.
+
+Timing targets live here, never in tests. Figures depend on the machine; where a baseline exists
+the benchmark also measures it in the same run.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+BENCHMARKS: dict[str, str] = {
+    "sim": "keizoku.benchmarks.sim:bench_sim",
+}
+
+
+def run_benchmark(name: str, **kwargs) -> dict:
+    module, func = BENCHMARKS[name].split(":")
+    import importlib
+
+    fn: Callable[..., dict] = getattr(importlib.import_module(module), func)
+    return fn(**kwargs)

@@ -15,7 +15,8 @@ frames: ``trunk`` (PlaCo's name for the floating base, same pose as ``base_link`
 ``right_foot`` at the sole centre (the geometry of the foot hangs from there, so the ankle F/T
 sensor between ankle and foot measures the sole's contact as a real one does), ``left_hand`` /
 ``right_hand`` (hand after the wrist F/T sensor) with ``left_palm`` / ``right_palm`` at the grasp
-point, ``imu_link``, ``head_camera`` (left camera, REP-103 body frame: x along the optical axis)
+point, ``imu_link``, ``head_camera`` (left camera, REP-103 body frame: x along the optical axis) and
+``head_camera_optical`` (the same camera in OpenCV's z-forward convention)
 and ``head_lidar`` (the spinning laser's hub; its spin is applied by the sensor model).
 
 Reflected rotor inertia (MuJoCo ``armature``) comes from the Maxon EC-4pole 30 rotor
@@ -140,6 +141,18 @@ DARK = (0.22, 0.23, 0.26, 1.0)
 ORANGE = (0.85, 0.45, 0.12, 1.0)
 
 
+def _rpy_from_columns(x, y, z) -> tuple[float, float, float]:
+    """URDF roll-pitch-yaw (R = Rz(yaw) Ry(pitch) Rx(roll)) of the rotation with these columns."""
+    R = [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]
+    pitch = math.asin(max(-1.0, min(1.0, -R[2][0])))
+    if abs(math.cos(pitch)) > 1e-9:
+        roll = math.atan2(R[2][1], R[2][2])
+        yaw = math.atan2(R[1][0], R[0][0])
+    else:  # gimbal lock: put it all in yaw
+        roll, yaw = 0.0, math.atan2(-R[0][1], R[1][1])
+    return roll, pitch, yaw
+
+
 def _mirror(lo: float, hi: float, axis: tuple[float, float, float]) -> tuple[float, float]:
     """Left-side range from the right side's (Table 2 gives the right): roll and yaw flip."""
     if axis[1] != 0.0:  # pitch axes keep their range
@@ -215,9 +228,12 @@ def _arm(side: str) -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]]:
         # Hand after the wrist F/T sensor: a palm block with the grasp point PALM_OFFSET below.
         LinkSpec(f"{side}_hand", 1.3, "box", (0.06, 0.09, 0.12), (0, 0, -0.06), color=DARK),
     ]
+    # Palm frame on the hand's inner face: z out of the palm (toward what it grasps), x along the
+    # fingers (down the hand), y = z x x. The inner face is -y for the left hand, +y for the right.
+    palm_rpy = _rpy_from_columns((0, 0, -1), (s, 0, 0), (0, -s, 0))
     frames = [
         FixedFrame(f"{side}_hand", f"{side}_wrist_roll_link", (0.0, 0.0, -0.03)),
-        FixedFrame(f"{side}_palm", f"{side}_hand", (0.0, 0.0, -(PALM_OFFSET - 0.03))),
+        FixedFrame(f"{side}_palm", f"{side}_hand", (0.0, -s * 0.045, -(PALM_OFFSET - 0.03)), palm_rpy),
     ]
     return joints, links, frames
 
@@ -249,6 +265,8 @@ def _torso_and_head() -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]
         FixedFrame("trunk", "base_link", (0, 0, 0)),
         FixedFrame("imu_link", "base_link", (0.0, 0.0, 0.02)),
         FixedFrame("head_camera", "head_link", (0.095, 0.035, 0.07)),
+        # OpenCV/ROS optical frame of the same camera: z along the optical axis, x right, y down.
+        FixedFrame("head_camera_optical", "head_camera", (0, 0, 0), (-math.pi / 2, 0.0, -math.pi / 2)),
         FixedFrame("head_lidar", "head_link", (0.06, 0.0, 0.16)),
     ]
     return joints, links, frames

@@ -201,6 +201,8 @@
   <joint name="imu_link_fixed" type="fixed"><parent link="base_link"/><child link="imu_link"/><origin xyz="0 0 0.02" rpy="0 0 0"/></joint>
   <link name="head_camera"/>
   <joint name="head_camera_fixed" type="fixed"><parent link="head_link"/><child link="head_camera"/><origin xyz="0.095 0.035 0.07" rpy="0 0 0"/></joint>
+  <link name="head_camera_optical"/>
+  <joint name="head_camera_optical_fixed" type="fixed"><parent link="head_camera"/><child link="head_camera_optical"/><origin xyz="0 0 0" rpy="-1.5708 0 -1.5708"/></joint>
   <link name="head_lidar"/>
   <joint name="head_lidar_fixed" type="fixed"><parent link="head_link"/><child link="head_lidar"/><origin xyz="0.06 0 0.16" rpy="0 0 0"/></joint>
   <link name="right_hand">
@@ -210,7 +212,7 @@
   </link>
   <joint name="right_hand_fixed" type="fixed"><parent link="right_wrist_roll_link"/><child link="right_hand"/><origin xyz="0 0 -0.03" rpy="0 0 0"/></joint>
   <link name="right_palm"/>
-  <joint name="right_palm_fixed" type="fixed"><parent link="right_hand"/><child link="right_palm"/><origin xyz="0 0 -0.07" rpy="0 0 0"/></joint>
+  <joint name="right_palm_fixed" type="fixed"><parent link="right_hand"/><child link="right_palm"/><origin xyz="0 0.045 -0.07" rpy="0 1.5708 1.5708"/></joint>
   <link name="left_hand">
     <inertial><origin xyz="0 0 -0.06"/><mass value="1.3"/><inertia ixx="0.0024375" ixy="0" ixz="0" iyy="0.00195" iyz="0" izz="0.0012675"/></inertial>
     <visual><origin xyz="0 0 -0.06" rpy="0 0 0"/><geometry><box size="0.06 0.09 0.12"/></geometry><material name="left_hand_mat"><color rgba="0.22 0.23 0.26 1"/></material></visual>
@@ -218,5 +220,5 @@
   </link>
   <joint name="left_hand_fixed" type="fixed"><parent link="left_wrist_roll_link"/><child link="left_hand"/><origin xyz="0 0 -0.03" rpy="0 0 0"/></joint>
   <link name="left_palm"/>
-  <joint name="left_palm_fixed" type="fixed"><parent link="left_hand"/><child link="left_palm"/><origin xyz="0 0 -0.07" rpy="0 0 0"/></joint>
+  <joint name="left_palm_fixed" type="fixed"><parent link="left_hand"/><child link="left_palm"/><origin xyz="0 -0.045 -0.07" rpy="0 1.5708 -1.5708"/></joint>
 </robot>
