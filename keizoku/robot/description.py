@@ -267,7 +267,7 @@ def _torso_and_head() -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]
         FixedFrame("head_camera", "head_link", (0.095, 0.035, 0.07)),
         # OpenCV/ROS optical frame of the same camera: z along the optical axis, x right, y down.
         FixedFrame("head_camera_optical", "head_camera", (0, 0, 0), (-math.pi / 2, 0.0, -math.pi / 2)),
-        FixedFrame("head_lidar", "head_link", (0.06, 0.0, 0.16)),
+        FixedFrame("head_lidar", "head_link", (0.12, 0.0, 0.13)),  # in front of the head box
     ]
     return joints, links, frames
 

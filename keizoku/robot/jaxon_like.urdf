@@ -204,7 +204,7 @@
   <link name="head_camera_optical"/>
   <joint name="head_camera_optical_fixed" type="fixed"><parent link="head_camera"/><child link="head_camera_optical"/><origin xyz="0 0 0" rpy="-1.5708 0 -1.5708"/></joint>
   <link name="head_lidar"/>
-  <joint name="head_lidar_fixed" type="fixed"><parent link="head_link"/><child link="head_lidar"/><origin xyz="0.06 0 0.16" rpy="0 0 0"/></joint>
+  <joint name="head_lidar_fixed" type="fixed"><parent link="head_link"/><child link="head_lidar"/><origin xyz="0.12 0 0.13" rpy="0 0 0"/></joint>
   <link name="right_hand">
     <inertial><origin xyz="0 0 -0.06"/><mass value="1.3"/><inertia ixx="0.0024375" ixy="0" ixz="0" iyy="0.00195" iyz="0" izz="0.0012675"/></inertial>
     <visual><origin xyz="0 0 -0.06" rpy="0 0 0"/><geometry><box size="0.06 0.09 0.12"/></geometry><material name="right_hand_mat"><color rgba="0.22 0.23 0.26 1"/></material></visual>

@@ -32,6 +32,7 @@ from keizoku.sim.scenes import build_scene  # noqa: E402
 from keizoku.sim.thermal_plant import ThermalPlant  # noqa: E402
 
 CONTROL_DT = 0.002
+THERMAL_DECIMATION = 10  # thermal plant at 50 Hz
 GRASP_DISTANCE = 0.02  # m: palm within this of a grasp frame ...
 GRASP_ANGLE = math.radians(10.0)  # ... and within this rotation of it, or the grasp fails
 
@@ -123,7 +124,9 @@ class SimBackend(RobotIO):
         self._servo_on = np.ones(len(self._names), dtype=bool)
         self._brake_q: np.ndarray | None = None
 
-        self.thermal = ThermalPlant.for_joints(JOINTS, time_scale=thermal_time_scale)
+        self.thermal = ThermalPlant(self._names, time_scale=thermal_time_scale)
+        self._tau_sq = np.zeros(len(self._names))
+        self._thermal_ticks = 0
         self.imu_model = S.ImuModel(self.noise, self.rng, rate_hz=1.0 / CONTROL_DT)
         self._wrench_sigma = S.wrench_sigma(self.noise)
         self._image_noise = S.NoiseBank(self.rng, CAMERA_HEIGHT * CAMERA_WIDTH * 3)
@@ -270,8 +273,16 @@ class SimBackend(RobotIO):
         return frame
 
     def _update_thermal(self) -> None:
+        # Heating goes with tau^2: accumulate it every tick and step the plant (time constants of
+        # minutes) at THERMAL_DECIMATION x the control period with the RMS torque.
         tau = self.data.actuator_force[self._act]
-        self.thermal.step(tau, CONTROL_DT)
+        self._tau_sq += tau * tau
+        self._thermal_ticks += 1
+        if self._thermal_ticks < THERMAL_DECIMATION:
+            return
+        self.thermal.step(np.sqrt(self._tau_sq / self._thermal_ticks), CONTROL_DT * self._thermal_ticks)
+        self._tau_sq[:] = 0.0
+        self._thermal_ticks = 0
         tripped = self.thermal.tripped
         if tripped.any() and self._servo_on[tripped].any():
             # JAXON's driver: the hot axis loses servo power; every other axis holds where it is.
@@ -328,12 +339,10 @@ class SimBackend(RobotIO):
         mujoco.mjv_updateScene(m, d, opt, None, cam, mujoco.mjtCatBit.mjCAT_ALL, scn)
         mujoco.mjr_render(rect, scn, con)
         mujoco.mjr_readPixels(rgb, depth, rect, con)
-        # One render pass gives both buffers; undo MuJoCo's reversed-Z perspective depth.
+        # One render pass gives both buffers; undo OpenGL's perspective depth to metres.
         extent = m.stat.extent
         near, far = m.vis.map.znear * extent, m.vis.map.zfar * extent
-        c = -0.5 * (-(far + near) / (far - near)) - 0.5
-        dc = -0.5 * (-(2.0 * far * near) / (far - near))
-        z = (dc / (depth.astype(np.float64) + c)).astype(np.float32)
+        z = (near * far / (far - depth.astype(np.float64) * (far - near))).astype(np.float32)
         z = np.flipud(z)
         img = np.flipud(rgb)
         return CameraImage(

@@ -78,13 +78,16 @@ def stand_posture() -> np.ndarray:
     return np.clip(q, lo + 1e-3, hi - 1e-3)
 
 
-def robot_spec() -> mujoco.MjSpec:
+def robot_spec(urdf_path=URDF_PATH) -> mujoco.MjSpec:
     """The robot as an ``MjSpec`` ready for a scene to add the world into ``worldbody``."""
     try:
-        spec = mujoco.MjSpec.from_file(str(URDF_PATH))
+        spec = mujoco.MjSpec.from_file(str(urdf_path))
     except Exception as exc:  # MuJoCo raises ValueError with a multi-line message
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"robot description {URDF_PATH.name} is malformed: {first}") from None
+        raise ValueError(f"robot description {urdf_path} is malformed: {first}") from None
+    missing = [j.name for j in JOINTS if spec.joint(j.name) is None]
+    if missing:
+        raise ValueError(f"robot description {urdf_path} lacks joints: {', '.join(missing[:5])}")
     spec.modelname = "keizoku_drc"
     opt = spec.option
     opt.timestep = PHYSICS_DT

@@ -29,7 +29,7 @@ DEG = math.pi / 180.0
 class NoiseConfig:
     """Noise figures; ``NoiseConfig.none()`` gives a noiseless sensor set for tests."""
 
-    encoder_sigma: float = 2e-5  # rad
+    encoder_sigma: float = 5e-6  # rad: motor-side incremental encoder through a 240-460:1 gear
     velocity_sigma: float = 2e-3  # rad/s
     torque_sigma: float = 1.0  # N m (HRP-4R's torque model residual was 1.4 N m)
     gyro_density: float = 0.01 * DEG  # rad/s/sqrt(Hz)
