@@ -69,6 +69,23 @@ DRIVES: dict[str, DriveClass] = {
 }
 
 
+# Joint PD servo gains per drive class, (kp [N m/rad], kv [N m s/rad]): the drivers' position loop,
+# part of the robot as hrpsys configures it. Hip/knee kp 3e4 walked in a feasibility check here; a
+# quarter of it fell. kv gives about 0.5-0.8 of critical damping with the reflected rotor inertia.
+SERVO_GAINS: dict[str, tuple[float, float]] = {
+    "hip_yaw": (15000.0, 150.0),
+    "hip_roll": (30000.0, 300.0),
+    "hip_pitch": (30000.0, 300.0),
+    "knee": (30000.0, 300.0),
+    "ankle_pitch": (20000.0, 200.0),
+    "ankle_roll": (20000.0, 200.0),
+    "waist_roll": (20000.0, 250.0),
+    "waist_pitch": (20000.0, 250.0),
+    "waist_yaw": (15000.0, 200.0),
+    "small": (6000.0, 60.0),
+}
+
+
 @dataclass(frozen=True)
 class JointSpec:
     """A revolute joint: name, parent/child links, origin in the parent, axis, range, drive."""

@@ -24,7 +24,7 @@ import math
 import mujoco
 import numpy as np
 
-from keizoku.robot.description import DRIVES, JOINTS, URDF_PATH
+from keizoku.robot.description import DRIVES, JOINTS, SERVO_GAINS, URDF_PATH
 
 ROBOT_CONTYPE = 2
 ROBOT_CONAFFINITY = 1
@@ -32,21 +32,6 @@ PHYSICS_DT = 0.001
 FOOT_SOLREF = (0.005, 1.0)
 FOOT_FRICTION = (1.0, 0.005, 0.0001)
 
-# Joint PD servo gains per drive class: (kp [N m/rad], kv [N m s/rad]). Hip/knee kp 3e4 walked in
-# the feasibility check; a quarter of it fell. kv gives roughly 0.5-0.8 of critical damping with
-# the reflected rotor inertia plus the link's.
-SERVO_GAINS: dict[str, tuple[float, float]] = {
-    "hip_yaw": (15000.0, 150.0),
-    "hip_roll": (30000.0, 300.0),
-    "hip_pitch": (30000.0, 300.0),
-    "knee": (30000.0, 300.0),
-    "ankle_pitch": (20000.0, 200.0),
-    "ankle_roll": (20000.0, 200.0),
-    "waist_roll": (20000.0, 250.0),
-    "waist_pitch": (20000.0, 250.0),
-    "waist_yaw": (15000.0, 200.0),
-    "small": (6000.0, 60.0),
-}
 JOINT_DAMPING = 2.0  # N m s/rad, gear viscous loss
 JOINT_FRICTIONLOSS = 1.0  # N m, harmonic drive static friction
 

@@ -1,0 +1,184 @@
+"""Walking trials scored by ground truth: ``keizoku bench walk`` and the controller's acceptance tests.
+
+A trial builds the simulated robot and the whole-body controller, lets it settle into its stance,
+walks a footstep plan and scores every landing against its planned pose and the end of the walk
+against the planned end pose. Ground truth is used here only, for scoring: the controller never
+sees it. The gait frame (the controller's odometry frame) is tied to the world by the true sole
+poses at the start of the walk.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from keizoku.control.footsteps import Footstep, footsteps_towards
+from keizoku.control.wbc import ControllerParams, WholeBodyController
+from keizoku.sim.backend import SimBackend
+
+SETTLE_S = 2.0
+
+
+@dataclass
+class Landing:
+    side: str
+    xy_error_m: float
+    z_error_m: float
+    tilt_deg: float
+    yaw_error_deg: float
+
+
+@dataclass
+class WalkResult:
+    fell: bool
+    fall_reason: str | None
+    landings: list[Landing]
+    end_error_m: float
+    end_yaw_error_deg: float
+    sim_seconds: float
+    wall_seconds: float
+    tick_us: list[float] = field(default_factory=list)
+
+    @property
+    def max_landing_error_m(self) -> float:
+        return max((math.hypot(l.xy_error_m, l.z_error_m) for l in self.landings), default=0.0)
+
+    @property
+    def max_landing_height_error_m(self) -> float:
+        return max((abs(l.z_error_m) for l in self.landings), default=0.0)
+
+    @property
+    def max_landing_tilt_deg(self) -> float:
+        return max((l.tilt_deg for l in self.landings), default=0.0)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_seconds / self.wall_seconds if self.wall_seconds > 0 else math.inf
+
+
+class GroundTruthScorer:
+    """Maps the controller's gait frame onto the world with the true soles at one instant."""
+
+    def __init__(self, sim: SimBackend, wbc: WholeBodyController):
+        self.sim = sim
+        left, right = wbc.gait.standing_feet()
+        (pl, Rl), (pr, Rr) = self.sole("left"), self.sole("right")
+        yaw_w = math.atan2(Rl[1, 0] + Rr[1, 0], Rl[0, 0] + Rr[0, 0])
+        yaw_g = math.atan2(math.sin(left.yaw) + math.sin(right.yaw), math.cos(left.yaw) + math.cos(right.yaw))
+        self.dyaw = yaw_w - yaw_g
+        self.mid_w = (pl + pr) / 2
+        self.mid_g = np.array([(left.x + right.x) / 2, (left.y + right.y) / 2, (left.z + right.z) / 2])
+
+    def sole(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        m, d = self.sim.model, self.sim.data
+        b = m.body(f"{side}_foot").id
+        return d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()
+
+    def to_world(self, x: float, y: float, z: float, yaw: float) -> tuple[np.ndarray, float]:
+        c, s = math.cos(self.dyaw), math.sin(self.dyaw)
+        p = np.array([x, y, z]) - self.mid_g
+        return self.mid_w + np.array([c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]]), yaw + self.dyaw
+
+    def landing(self, f: Footstep) -> Landing:
+        p, R = self.sole(f.side)
+        pw, yw = self.to_world(f.x, f.y, f.z, f.yaw)
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        return Landing(f.side, float(np.linalg.norm(p[:2] - pw[:2])), float(p[2] - pw[2]),
+                       math.degrees(math.acos(min(1.0, R[2, 2]))),
+                       math.degrees((yaw - yw + math.pi) % (2 * math.pi) - math.pi))
+
+
+def make_robot(scene: str = "flat", seed: int = 0, sensors: bool = False,
+               params: ControllerParams | None = None, **sim_kwargs) -> tuple[SimBackend, WholeBodyController]:
+    sim = SimBackend(scene=scene, seed=seed, lidar=sensors, camera=sensors, **sim_kwargs)
+    return sim, WholeBodyController(sim, params)
+
+
+def step(sim: SimBackend, wbc: WholeBodyController, seconds: float,
+         on_tick: Callable[[], None] | None = None, ticks_us: list | None = None) -> bool:
+    """Run controller + simulator for ``seconds``; False as soon as the robot falls."""
+    for _ in range(int(round(seconds / sim.control_period))):
+        status = wbc.tick()
+        sim.tick()
+        if ticks_us is not None:
+            ticks_us.append(status.tick_seconds * 1e6)
+        if on_tick is not None:
+            on_tick()
+        if status.state.value == "fallen":
+            return False
+    return True
+
+
+def walk_trial(footsteps_fn: Callable[[Footstep, Footstep], Sequence[Footstep]], scene: str = "flat",
+               seed: int = 0, sensors: bool = False, sim: SimBackend | None = None,
+               wbc: WholeBodyController | None = None, settle_s: float = SETTLE_S,
+               after_s: float = 1.5, disturbance: Callable[[SimBackend], None] | None = None) -> WalkResult:
+    """Settle, walk ``footsteps_fn(left, right)`` (gait frame) to its end, then score it."""
+    if sim is None or wbc is None:
+        sim, wbc = make_robot(scene, seed, sensors)
+    t0 = time.perf_counter()
+    ok = step(sim, wbc, settle_s)
+    scorer = GroundTruthScorer(sim, wbc)
+    left, right = wbc.gait.standing_feet()
+    footsteps = list(footsteps_fn(left, right))
+    wbc.walk(footsteps)
+    landings: list[Landing] = []
+    seen = [len(wbc.gait.landed)]
+    ticks: list[float] = []
+
+    def on_tick() -> None:
+        landed = wbc.gait.landed
+        while len(landed) > seen[0]:
+            landings.append(scorer.landing(landed[seen[0]]))
+            seen[0] += 1
+        if disturbance is not None:
+            disturbance(sim)
+
+    budget = 4.0 + 1.2 * len(footsteps) * wbc.params.gait.single_support_duration * (1 + wbc.params.gait.double_support_ratio)
+    elapsed = 0.0
+    while ok and wbc.gait.walking and elapsed < budget:
+        ok = step(sim, wbc, 0.5, on_tick, ticks)
+        elapsed += 0.5
+    ok = ok and step(sim, wbc, after_s, on_tick, ticks)
+    wall = time.perf_counter() - t0
+    a, b = footsteps[-1], footsteps[-2]
+    end_w, end_yaw = scorer.to_world((a.x + b.x) / 2, (a.y + b.y) / 2, (a.z + b.z) / 2, a.yaw)
+    (pl, Rl), (pr, Rr) = scorer.sole("left"), scorer.sole("right")
+    yaw_now = math.atan2(Rl[1, 0] + Rr[1, 0], Rl[0, 0] + Rr[0, 0])
+    return WalkResult(
+        fell=not ok or sim.fell(), fall_reason=wbc.fall_reason, landings=landings,
+        end_error_m=float(np.linalg.norm(((pl + pr) / 2)[:2] - end_w[:2])),
+        end_yaw_error_deg=math.degrees((yaw_now - end_yaw + math.pi) % (2 * math.pi) - math.pi),
+        sim_seconds=sim.time, wall_seconds=wall, tick_us=ticks)
+
+
+def towards(dx: float, dy: float = 0.0, dyaw: float = 0.0, **kw) -> Callable[[Footstep, Footstep], list[Footstep]]:
+    """Footsteps that move the feet's midpoint by (dx, dy) and turn by dyaw, from where they are."""
+    def plan(left: Footstep, right: Footstep) -> list[Footstep]:
+        mx, my = (left.x + right.x) / 2, (left.y + right.y) / 2
+        yaw = math.atan2(math.sin(left.yaw) + math.sin(right.yaw), math.cos(left.yaw) + math.cos(right.yaw))
+        c, s = math.cos(yaw), math.sin(yaw)
+        return footsteps_towards(left, right, mx + c * dx - s * dy, my + s * dx + c * dy, yaw + dyaw, **kw)
+    return plan
+
+
+def bench_walk(distance: float = 10.0, seed: int = 0, scene: str = "flat") -> dict:
+    """``keizoku bench walk``: 10 m with every sensor on (lidar and cameras rendering)."""
+    result = walk_trial(towards(distance), scene=scene, seed=seed, sensors=True)
+    ticks = np.array(result.tick_us) if result.tick_us else np.zeros(1)
+    return {
+        "real_time_factor": result.real_time_factor,
+        "control_tick_us": {"mean": float(ticks.mean()), "p99": float(np.percentile(ticks, 99))},
+        "max_landing_error_m": result.max_landing_error_m,
+        "fell": result.fell,
+        "end_error_m": result.end_error_m,
+        "max_landing_height_error_m": result.max_landing_height_error_m,
+        "max_landing_tilt_deg": result.max_landing_tilt_deg,
+        "landings": len(result.landings),
+        "distance_m": distance,
+        "scene": scene,
+    }

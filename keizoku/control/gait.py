@@ -1,0 +1,353 @@
+"""Gait generator: PlaCo's LIPM walk pattern generator driven by footstep lists.
+
+PlaCo (Rhoban) plans the CoM with a linear-inverted-pendulum QP that keeps the ZMP inside the
+support polygons (the preview-control idea of Kajita, solved as one QP over the horizon), builds
+cubic swing-foot trajectories and interpolates foot and trunk yaw. We take it as it is: a
+feasibility check here walked a primitive-shape JAXON with it, and it walks this robot open loop
+(``keizoku bench walk``). What PlaCo does not do, and this module adds:
+
+* arbitrary footstep lists (not only its repetitive planner), with ``z`` for steps, and replacing
+  the remaining footsteps while walking (for online footstep correction, thesis Eq. 6.1);
+* a walk-at-velocity mode (footsteps generated a few steps ahead from a velocity command);
+* a CoM height that follows the support feet's height (PlaCo's is constant in the world), so the
+  robot can climb a step without crouching into its knee limit;
+* the target base velocity and waist height that localization uses as its control input.
+
+Everything here is on the controller's clock and in the gait frame (see ``footsteps``).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import placo
+
+from keizoku.control.footsteps import Footstep, other, validate_sequence
+
+_SIDE = {"left": placo.HumanoidRobot_Side.left, "right": placo.HumanoidRobot_Side.right}
+
+
+@dataclass
+class GaitParams:
+    """Walking parameters for a JAXON-class biped (slow, long steps, about 0.25 m/s)."""
+
+    single_support_duration: float = 0.7  # s
+    single_support_timesteps: int = 10
+    double_support_ratio: float = 0.3  # of the single support duration
+    startend_double_support_ratio: float = 2.0
+    planned_timesteps: int = 60
+    com_height: float = 1.02  # m above the support soles
+    step_height: float = 0.06  # m, swing foot clearance
+    foot_rise_ratio: float = 0.2
+    trunk_pitch: float = 0.0
+    foot_length: float = 0.25
+    foot_width: float = 0.14
+    feet_spacing: float = 0.20
+    zmp_margin: float = 0.03
+    max_step_forward: float = 0.25
+    max_step_backward: float = 0.15
+    max_step_side: float = 0.10
+    max_step_turn: float = 0.30
+
+    def placo(self) -> placo.HumanoidParameters:
+        p = placo.HumanoidParameters()
+        p.single_support_duration = self.single_support_duration
+        p.single_support_timesteps = self.single_support_timesteps
+        p.double_support_ratio = self.double_support_ratio
+        p.startend_double_support_ratio = self.startend_double_support_ratio
+        p.planned_timesteps = self.planned_timesteps
+        p.walk_com_height = self.com_height
+        p.walk_foot_height = self.step_height
+        p.walk_trunk_pitch = self.trunk_pitch
+        p.walk_foot_rise_ratio = self.foot_rise_ratio
+        p.foot_length = self.foot_length
+        p.foot_width = self.foot_width
+        p.feet_spacing = self.feet_spacing
+        p.zmp_margin = self.zmp_margin
+        p.walk_max_dx_forward = self.max_step_forward
+        p.walk_max_dx_backward = self.max_step_backward
+        p.walk_max_dy = self.max_step_side
+        p.walk_max_dtheta = self.max_step_turn
+        return p
+
+
+@dataclass(frozen=True)
+class GaitTargets:
+    """What the gait wants at one instant (gait frame)."""
+
+    T_left: np.ndarray  # 4x4 sole pose
+    T_right: np.ndarray
+    com: np.ndarray  # (3,)
+    com_velocity: np.ndarray  # (3,)
+    trunk_rotation: np.ndarray  # 3x3
+    support: str  # "left" | "right" | "both"
+    walking: bool
+
+
+class GaitGenerator:
+    """Footstep lists in, foot/CoM/trunk targets out, on the controller's clock."""
+
+    def __init__(self, robot: placo.HumanoidRobot, params: GaitParams | None = None):
+        self.robot = robot
+        self.params = params or GaitParams()
+        self.hp = self.params.placo()
+        self.wpg = placo.WalkPatternGenerator(robot, self.hp)
+        self.omega = math.sqrt(9.81 / self.params.com_height)
+        self.trajectory = None
+        self.t = 0.0
+        self._velocity_cmd: tuple[float, float, float] | None = None
+        self._pending: list[Footstep] | None = None
+        self._stand_feet = (Footstep.from_matrix("left", robot.get_T_world_left()),
+                            Footstep.from_matrix("right", robot.get_T_world_right()))
+        self.planned: list[Footstep] = []  # not yet landed, the one in flight first
+        self.landed: list[Footstep] = []  # planned poses of the footsteps that landed
+
+    # --- commands ------------------------------------------------------------------------------
+    @property
+    def walking(self) -> bool:
+        return self.trajectory is not None and self.t < self.trajectory.t_end
+
+    def standing_feet(self) -> tuple[Footstep, Footstep]:
+        """Current (or final) feet when standing; the planned landing poses when walking."""
+        if self.trajectory is None:
+            return self._stand_feet
+        tt = min(self.t, self.trajectory.t_end)
+        return (Footstep.from_matrix("left", self.trajectory.get_T_world_left(tt)),
+                Footstep.from_matrix("right", self.trajectory.get_T_world_right(tt)))
+
+    def walk(self, footsteps: Sequence[Footstep]) -> None:
+        """Walk a footstep list. While walking, the remaining footsteps are replaced."""
+        footsteps = list(footsteps)
+        if not footsteps:
+            raise ValueError("empty footstep list")
+        self._velocity_cmd = None
+        if self.walking:
+            self.replace_remaining(footsteps)
+        else:
+            self._start(footsteps)
+
+    def walk_velocity(self, vx: float, vy: float, wz: float) -> None:
+        """Walk at a body velocity [m/s, m/s, rad/s] until ``stop()``; re-planned each step."""
+        p = self.params
+        step_t = p.single_support_duration * (1 + p.double_support_ratio)
+        dx = float(np.clip(vx * step_t, -p.max_step_backward, p.max_step_forward))
+        dy = float(np.clip(vy * step_t, -p.max_step_side, p.max_step_side))
+        dth = float(np.clip(wz * step_t, -p.max_step_turn, p.max_step_turn))
+        self._velocity_cmd = (dx, dy, dth)
+        if not self.walking:
+            self._start(self._velocity_footsteps())
+        elif self._can_replan():
+            self._replace_after_landing(self._velocity_footsteps())
+
+    def stop(self) -> None:
+        """Finish the step in progress, bring the other foot beside it, and stand."""
+        self._velocity_cmd = None
+        if self.walking:
+            self._replace_after_landing([])  # waits for the next single support if needed
+
+    def replace_remaining(self, footsteps: Sequence[Footstep]) -> bool:
+        """Replace the footsteps after the one in flight. Returns False if it must wait."""
+        return self._replace_after_landing(list(footsteps))
+
+    # --- per tick ------------------------------------------------------------------------------
+    def step(self, dt: float) -> GaitTargets:
+        """Advance the clock by ``dt``; note landings; return the targets."""
+        if self.trajectory is not None:
+            before = self._support_key(self.t)
+            self.t += dt
+            after = self._support_key(min(self.t, self.trajectory.t_end))
+            if before[0] != "both" and after != before and self.planned:
+                self.landed.append(self.planned.pop(0))  # the swing foot came down
+            if self._velocity_cmd is not None and self._can_replan() and before != after:
+                self._replace_after_landing(self._velocity_footsteps())
+            elif self._pending is not None:
+                self._replace_after_landing(self._pending)
+            if self.t >= self.trajectory.t_end:
+                self._finish()
+        return self.targets()
+
+    def targets(self) -> GaitTargets:
+        if self.trajectory is None:
+            left, right = self._stand_feet
+            com = np.array([(left.x + right.x) / 2, (left.y + right.y) / 2,
+                            (left.z + right.z) / 2 + self.params.com_height])
+            yaw = _mean_yaw(left.yaw, right.yaw)
+            return GaitTargets(left.matrix, right.matrix, com, np.zeros(3),
+                               _rot_z(yaw) @ _rot_y(self.params.trunk_pitch), "both", False)
+        tr = self.trajectory
+        tt = min(self.t, tr.t_end)
+        com = np.array(tr.get_p_world_CoM(tt))
+        com[2] = self._support_height(tt) + self.params.com_height
+        support = "both" if tr.support_is_both(tt) else str(tr.support_side(tt))
+        return GaitTargets(np.array(tr.get_T_world_left(tt)), np.array(tr.get_T_world_right(tt)), com,
+                           np.array(tr.get_v_world_CoM(tt)), np.array(tr.get_R_world_trunk(tt)), support, True)
+
+    def zmp_reference(self) -> np.ndarray:
+        """(2,) the planned ZMP now (the LIPM's: CoM minus CoM acceleration / omega^2)."""
+        if self.trajectory is None:
+            left, right = self._stand_feet
+            return np.array([(left.x + right.x) / 2, (left.y + right.y) / 2])
+        tt = min(self.t, self.trajectory.t_end)
+        return np.array(self.trajectory.get_p_world_ZMP(tt, self.omega))
+
+    def remaining_footsteps(self) -> list[Footstep]:
+        """Footsteps not yet landed, the one in flight first."""
+        return list(self.planned)
+
+    # --- internals -----------------------------------------------------------------------------
+    def _support_key(self, t: float) -> tuple[str, float]:
+        s = self.trajectory.get_support(t)
+        return ("both" if s.is_both() else str(s.side()), round(float(self.trajectory.get_part_t_start(t)), 6))
+
+    def _can_replan(self) -> bool:
+        return self.trajectory is not None and self.wpg.can_replan_supports(self.trajectory, self.t)
+
+    def _placo_footstep(self, f: Footstep) -> placo.Footstep:
+        fs = placo.Footstep(self.hp.foot_width, self.hp.foot_length)
+        fs.side = _SIDE[f.side]
+        fs.frame = f.matrix
+        return fs
+
+    def _supports(self, sequence: list[Footstep], t_start: float, start: bool):
+        seq = placo.Footsteps()
+        for f in sequence:
+            seq.append(self._placo_footstep(f))
+        return placo.FootstepsPlanner.make_supports(seq, t_start, start, self.hp.has_double_support(), True)
+
+    def _start(self, footsteps: list[Footstep]) -> None:
+        left, right = self._stand_feet
+        first = footsteps[0].side
+        current = [left, right] if first == "left" else [right, left]
+        validate_sequence(current[1:] + footsteps)
+        supports = self._supports(current + footsteps, self.t, True)
+        com = np.array([(left.x + right.x) / 2, (left.y + right.y) / 2, self.params.com_height])
+        self.trajectory = self.wpg.plan(supports, com, self.t)
+        self.planned = list(footsteps)
+        self._pending = None
+
+    def _in_flight(self) -> tuple[Footstep, Footstep]:
+        """(stance foot, landing pose of the swing foot) during a single support."""
+        tr = self.trajectory
+        current, nxt = tr.get_support(self.t), tr.get_next_support(self.t, 1)
+        stance_side = str(current.side())
+        stance = Footstep.from_matrix(stance_side, np.array(current.footstep_frame(_SIDE[stance_side])))
+        landing_side = other(stance_side)
+        landing = Footstep.from_matrix(landing_side, np.array(nxt.footstep_frame(_SIDE[landing_side])))
+        return stance, landing
+
+    def _replace_after_landing(self, footsteps: list[Footstep]) -> bool:
+        if self.trajectory is None:
+            if footsteps:
+                self._start(footsteps)
+            return True
+        if not self._can_replan():
+            self._pending = footsteps  # retried each tick until the next single support
+            return False
+        tr = self.trajectory
+        current = tr.get_support(self.t)
+        stance, landing = self._in_flight()
+        if footsteps and footsteps[0].side == landing.side:
+            footsteps = footsteps[1:]  # that foot is already in flight to its landing
+        if not footsteps:  # stop: the stance foot comes down beside the landing foot
+            footsteps = [beside(landing, self.params.feet_spacing)]
+        validate_sequence([stance, landing] + footsteps)
+        supports = self._supports([stance, landing] + footsteps, current.t_start, False)
+        first = supports[0]
+        elapsed = self.t - max(tr.t_start, current.t_start)
+        first.elapsed_ratio = current.elapsed_ratio + elapsed / (self.hp.single_support_duration * current.time_ratio)
+        first.time_ratio = current.time_ratio
+        supports[0] = first
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.trajectory = self.wpg.replan(supports, tr, self.t)
+        self.planned = [landing] + footsteps
+        self._pending = None
+        return True
+
+    def _velocity_footsteps(self, n: int = 4) -> list[Footstep]:
+        """The next ``n`` footsteps of the velocity command, after the foot in flight."""
+        dx, dy, dth = self._velocity_cmd
+        if self.trajectory is not None and self._can_replan():
+            stance, landing = self._in_flight()
+            feet = {stance.side: stance, landing.side: landing}
+            side = stance.side
+        else:
+            left, right = self.standing_feet()
+            feet = {"left": left, "right": right}
+            side = "left" if (dy > 1e-4 or (abs(dy) <= 1e-4 and dth >= 0)) else "right"
+        steps = []
+        for _ in range(n):
+            ref = feet[other(side)]
+            yaw = ref.yaw + dth
+            c, s = math.cos(yaw), math.sin(yaw)
+            ly = dy + self.params.feet_spacing * (1 if side == "left" else -1)
+            step = Footstep(side, ref.x + c * dx - s * ly, ref.y + s * dx + c * ly, yaw, ref.z)
+            steps.append(step)
+            feet[side] = step
+            side = other(side)
+        return steps
+
+    def _support_height(self, t: float) -> float:
+        """Sole height under the CoM: the stance foot's, blended across double supports."""
+        tr = self.trajectory
+        s = tr.get_support(t)
+        if not s.is_both():
+            return float(np.array(s.footstep_frame(s.side()))[2, 3])
+        zl = float(np.array(s.footstep_frame(_SIDE["left"]))[2, 3])
+        zr = float(np.array(s.footstep_frame(_SIDE["right"]))[2, 3])
+        if s.start or s.end:
+            return (zl + zr) / 2
+        # The previous support, found through get_support(): PlaCo 0.10.2's get_prev_support()
+        # assigns through a reference into the trajectory's parts and corrupts the trajectory
+        # (the double support it is called from becomes a copy of the single support before it).
+        t0 = tr.get_part_t_start(t)
+        prev = tr.get_support(t0 - 1e-4)
+        if prev.is_both():
+            return (zl + zr) / 2
+        # From the previous stance foot to the one that just landed.
+        t1 = tr.get_part_t_end(t)
+        a = _smooth((t - t0) / max(t1 - t0, 1e-6))
+        z_prev = float(np.array(prev.footstep_frame(prev.side()))[2, 3])
+        z_next = zl if str(prev.side()) == "right" else zr
+        return (1 - a) * z_prev + a * z_next
+
+    def _finish(self) -> None:
+        tr = self.trajectory
+        self._stand_feet = (Footstep.from_matrix("left", np.array(tr.get_T_world_left(tr.t_end))),
+                            Footstep.from_matrix("right", np.array(tr.get_T_world_right(tr.t_end))))
+        if self.planned:
+            self.landed.extend(self.planned)
+        self.trajectory = None
+        self.planned = []
+        self._velocity_cmd = None
+        self._pending = None
+
+
+def beside(foot: Footstep, spacing: float) -> Footstep:
+    """The other foot's standing pose beside ``foot``."""
+    off = spacing * (1 if foot.side == "right" else -1)
+    return Footstep(other(foot.side), foot.x - math.sin(foot.yaw) * off, foot.y + math.cos(foot.yaw) * off,
+                    foot.yaw, foot.z)
+
+
+def _mean_yaw(a: float, b: float) -> float:
+    return math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))
+
+
+def _smooth(a: float) -> float:
+    a = min(max(a, 0.0), 1.0)
+    return a * a * (3 - 2 * a)
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rot_y(pitch: float) -> np.ndarray:
+    c, s = math.cos(pitch), math.sin(pitch)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])

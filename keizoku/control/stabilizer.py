@@ -1,0 +1,135 @@
+"""Balance feedback on the foot force/torque sensors and the IMU (ours; PlaCo's IK never reads the robot).
+
+A robot with stiff position servos and flat feet is, to the planner, a kinematic chain bolted to
+the floor: what it cannot command is the whole body rotating about a sole edge once the real ZMP
+leaves the foot, which is how model error (a LIPM plan for a multi-body robot, landing impacts,
+pushes, a carried box) ends in a fall. Open loop the walk here was on a knife edge: two runs that
+differed by one control tick in when a support switched, one walked 2.2 m and one fell. The
+stabiliser closes two loops, in the way of hrpsys-base's (Kajita et al. 2010):
+
+1. **DCM tracking through the ZMP.** The IMU's tilt of the pelvis relative to the commanded
+   model, acting on the CoM's lever about the feet, is the part of the divergent component of
+   motion (capture point) the servos did not command: ``e = theta x r + (w x r) / omega``. The
+   desired ZMP is ``p_d = p_ref + k_zmp * e`` (``k_zmp = 1 + k/omega`` makes ``e`` decay at rate
+   ``k``), clamped into the support polygon.
+2. **Ankle damping control.** Each foot in contact gets the desired CoP share of ``p_d`` and
+   complies about its sole axes so its measured moment tracks that reference:
+   ``d(theta)/dt = (m_meas - m_des) / D - theta / T``; ``theta`` is added to the ankle pitch and
+   roll references. The ankles then behave as torque sources, the landing foot settles flat
+   instead of rocking on an edge, and moving the CoP is what rotates the body back.
+
+Feeding back the *kinematic* CoM (measured joints) instead was tried first: the commanded motion
+itself is then in the loop with gain k(1 + s/omega) through the servos, which oscillated at once;
+so was shifting the IK's CoM target by ``e``, which rocked the robot (moving the body fast makes
+the ZMP jump the other way first). Both are documented in the issue note.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class StabilizerParams:
+    k_zmp: float = 1.6  # desired-ZMP gain on the DCM error (1 + k/omega with k ~ 2 1/s)
+    damping: float = 800.0  # N m s/rad: ankle compliance about the sole axes
+    return_time: float = 1.0  # s: the compliance offset relaxes to zero at this rate
+    max_ankle_offset: float = 0.12  # rad
+    contact_force: float = 80.0  # N: below this a foot is not controlled (in the air)
+    zmp_margin: float = 0.02  # m inside the sole for the desired CoP
+    foot_length: float = 0.25
+    foot_width: float = 0.14
+    enabled: bool = True
+
+
+def damping_step(theta: tuple, m_meas: tuple, m_des: tuple, damping: float, return_time: float,
+                 dt: float, limit: float) -> tuple[float, float]:
+    """One step of ankle damping control: d(theta)/dt = (m_meas - m_des)/D - theta/T (roll, pitch)."""
+    out = []
+    for th, mm, md in zip(theta, m_meas, m_des):
+        th = th + dt * ((mm - md) / damping - th / return_time)
+        out.append(min(limit, max(-limit, th)))
+    return out[0], out[1]
+
+
+def clamp_to_sole(p, center, yaw: float, half_length: float, half_width: float) -> tuple[float, float]:
+    """Nearest point to ``p`` inside a sole rectangle (world x, y)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = p[0] - center[0], p[1] - center[1]
+    lx = min(half_length, max(-half_length, c * dx + s * dy))
+    ly = min(half_width, max(-half_width, -s * dx + c * dy))
+    return center[0] + c * lx - s * ly, center[1] + s * lx + c * ly
+
+
+def moment_for_cop(cop, center, yaw: float, fz: float) -> tuple[float, float]:
+    """Sole-frame moment (mx, my) about the sole centre that puts the CoP at ``cop``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = cop[0] - center[0], cop[1] - center[1]
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    return fz * ly, -fz * lx
+
+
+@dataclass
+class StabilizerOutput:
+    zmp_desired: np.ndarray
+    ankle_offsets: dict = field(default_factory=dict)  # side -> (roll, pitch) rad
+
+
+class Stabilizer:
+    """DCM-to-ZMP feedback realised by ankle damping control on the foot F/T sensors."""
+
+    def __init__(self, params: StabilizerParams | None = None):
+        self.params = params or StabilizerParams()
+        self.theta = {"left": (0.0, 0.0), "right": (0.0, 0.0)}  # (roll, pitch) rad
+        self.last = StabilizerOutput(np.zeros(2), dict(self.theta))
+
+    def update(self, zmp_ref: np.ndarray, dcm_error: np.ndarray, feet: dict, wrenches: dict,
+               dt: float) -> StabilizerOutput:
+        """Advance the controller.
+
+        Args:
+            zmp_ref: (2,) planned ZMP, gait frame.
+            dcm_error: (2,) measured DCM displacement the servos did not command.
+            feet: side -> 4x4 planned sole pose (gait frame).
+            wrenches: ``"left_foot"``/``"right_foot"`` -> measured (6,) wrench in the sole frame.
+        """
+        p = self.params
+        hl, hw = p.foot_length / 2 - p.zmp_margin, p.foot_width / 2 - p.zmp_margin
+        centers = {s: (float(T[0, 3]), float(T[1, 3])) for s, T in feet.items()}
+        yaws = {s: math.atan2(T[1, 0], T[0, 0]) for s, T in feet.items()}
+        fz = {s: float(wrenches[f"{s}_foot"][2]) for s in feet}
+        contact = [s for s in feet if fz[s] > p.contact_force]
+        k = p.k_zmp if p.enabled else 0.0
+        p_d = (float(zmp_ref[0]) + k * float(dcm_error[0]), float(zmp_ref[1]) + k * float(dcm_error[1]))
+        # Desired CoP of each foot in contact: the desired ZMP clamped to that sole, or, in double
+        # support, the ZMP's offset from the line between the soles applied to each sole.
+        cops = {}
+        if len(contact) == 1:
+            s = contact[0]
+            cops[s] = p_d = clamp_to_sole(p_d, centers[s], yaws[s], hl, hw)
+        elif len(contact) == 2:
+            (ax, ay), (bx, by) = centers["left"], centers["right"]
+            abx, aby = ax - bx, ay - by
+            t = ((p_d[0] - bx) * abx + (p_d[1] - by) * aby) / max(abx * abx + aby * aby, 1e-9)
+            t = min(1.0, max(0.0, t))
+            ox, oy = p_d[0] - (bx + t * abx), p_d[1] - (by + t * aby)
+            for s in contact:
+                cx, cy = centers[s]
+                cops[s] = clamp_to_sole((cx + ox, cy + oy), centers[s], yaws[s], hl, hw)
+        offsets = {}
+        for s in feet:
+            if s in cops and p.enabled:
+                w = wrenches[f"{s}_foot"]
+                m_des = moment_for_cop(cops[s], centers[s], yaws[s], fz[s])
+                self.theta[s] = damping_step(self.theta[s], (float(w[3]), float(w[4])), m_des, p.damping,
+                                             p.return_time, dt, p.max_ankle_offset)
+            else:  # in the air: relax so the foot lands flat
+                decay = 1.0 - 5.0 * dt / p.return_time
+                self.theta[s] = (self.theta[s][0] * decay, self.theta[s][1] * decay)
+            offsets[s] = self.theta[s]
+        p_d = np.array(p_d)
+        self.last = StabilizerOutput(p_d, offsets)
+        return self.last

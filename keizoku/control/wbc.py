@@ -1,0 +1,344 @@
+"""The 500 Hz whole-body controller (the hrpsys layer of thesis appendix A.2) on ``RobotIO``.
+
+Each tick: read the sensor frame; advance the gait generator; estimate the CoM/DCM from the
+measured joints, IMU and foot F/T (``state``); close the balance loop (``stabilizer``); set the
+whole-body IK tasks (feet, CoM, trunk attitude, hands, gaze, posture) and solve them with PlaCo's
+kinematics QP on Pinocchio; apply the thermal torque limiter; write the joint references.
+
+The kinematic model PlaCo integrates is the *commanded* robot: its floating base is pinned to the
+planned stance foot every tick, so it never drifts. Its base velocity and waist height are what
+the gait generator asks of the robot and are published as the localization's control input.
+
+API for skills (all times are the controller's clock, i.e. sim time): ``walk``, ``walk_velocity``,
+``replace_footsteps``, ``stop``, ``move_hand``, ``hold_hand``, ``release_hand_target``, ``grasp``,
+``release``, ``look_at``, ``go_to_posture``, ``set_torque_limits``.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import placo
+
+from keizoku.control.footsteps import Footstep
+from keizoku.control.gait import GaitGenerator, GaitParams, GaitTargets
+from keizoku.control.hands import HandController
+from keizoku.control.stabilizer import Stabilizer, StabilizerParams
+from keizoku.control.state import MeasuredState, StateEstimator
+from keizoku.control.torque_limiter import TorqueLimiter, limiter_params_from_servo
+from keizoku.robot.description import DRIVES, JOINT_NAMES, JOINTS, SERVO_GAINS, URDF_PATH
+from keizoku.robot_io import JointCommand, RobotIO
+
+log = logging.getLogger(__name__)
+
+
+UPPER_BODY = [j.name for j in JOINTS if not any(k in j.name for k in ("hip", "knee", "ankle"))]
+ARM_PREFIXES = {"left": "left_", "right": "right_"}
+ARM_WORDS = ("collar", "shoulder", "elbow", "wrist")
+
+
+def make_thermal_limiter(tau_c: float = 0.1, margin: float = 10.0) -> TorqueLimiter:
+    """The thesis's torque limiter (ch. 3 §4-5) for this robot's stiff position servos.
+
+    The joint model of Eq. 3.21 for a stiff servo on a quasi-static load is its stiffness
+    (``limiter_params_from_servo``); tau_c = 0.1 s is well above the servos' own time constants.
+    """
+    kp = np.array([SERVO_GAINS[j.drive][0] for j in JOINTS])
+    kv = np.array([SERVO_GAINS[j.drive][1] for j in JOINTS])
+    armature = np.array([DRIVES[j.drive].armature for j in JOINTS])
+    params = limiter_params_from_servo(kp, kv, armature, tau_c, margin=margin)
+    return TorqueLimiter(params, q_min=np.array([j.lower for j in JOINTS]), q_max=np.array([j.upper for j in JOINTS]))
+
+
+class ControlState(enum.Enum):
+    STARTING = "starting"  # moving from the initial posture to the controller's stance
+    STANDING = "standing"
+    WALKING = "walking"
+    FALLEN = "fallen"
+
+
+POSTURES = {"stand": 1.02, "crouch": 0.84}
+
+
+@dataclass
+class ControllerParams:
+    gait: GaitParams = field(default_factory=GaitParams)
+    stabilizer: StabilizerParams = field(default_factory=StabilizerParams)
+    start_duration: float = 1.5  # s, blend from the initial posture to the stance
+    fall_tilt: float = math.radians(30.0)
+    fall_dcm_error: float = 0.25  # m: the DCM this far from the commanded one ...
+    fall_dcm_time: float = 0.3  # s: ... for this long cannot be recovered
+    arm_posture: dict = field(default_factory=lambda: {
+        "right_shoulder_pitch": 0.20, "right_shoulder_roll": -0.35, "right_elbow": -0.60,
+        "left_shoulder_pitch": 0.20, "left_shoulder_roll": 0.35, "left_elbow": -0.60,
+        "waist_pitch": 0.03})
+
+
+@dataclass(frozen=True)
+class ControlStatus:
+    """What one tick did and what the controller wants (published every tick)."""
+
+    stamp: float
+    state: ControlState
+    fall_reason: str | None
+    support: str
+    target_base_velocity: np.ndarray  # (6,) vx vy vz wx wy wz, base frame (localization input)
+    target_waist_height: float  # m, base_link height above the gait frame's floor
+    target_base_pose: np.ndarray  # 4x4 commanded base_link pose in the gait frame
+    measured: MeasuredState | None
+    remaining_footsteps: int
+    tick_seconds: float
+
+
+class WholeBodyController:
+    """Balance, walking and manipulation at the control rate, over any ``RobotIO``."""
+
+    def __init__(self, io: RobotIO, params: ControllerParams | None = None):
+        self.io = io
+        self.params = params or ControllerParams()
+        self.dt = io.control_period
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.robot = placo.HumanoidRobot(str(URDF_PATH))
+        self.solver = placo.KinematicsSolver(self.robot)
+        self.solver.enable_joint_limits(True)
+        self.solver.enable_velocity_limits(True)
+        self.solver.dt = self.dt
+        self._qidx = np.array([self.robot.model.joints[self.robot.model.getJointId(n)].idx_q for n in JOINT_NAMES])
+        self._lower = np.array([j.lower for j in JOINTS])
+        self._upper = np.array([j.upper for j in JOINTS])
+
+        frame = io.read()
+        self._sync_model_to(frame.q)
+        self.tasks = placo.WalkTasks()
+        self.tasks.initialize_tasks(self.solver, self.robot)
+        self.posture_task = self.solver.add_joints_task()
+        self._posture = {n: float(frame.q[i]) for i, n in enumerate(JOINT_NAMES) if n in UPPER_BODY}
+        self._posture.update(self.params.arm_posture)
+        self.posture_task.set_joints(self._posture)
+        self.posture_task.configure("posture", "soft", 1.0)
+        self.hands = HandController(self.solver, self.robot)
+        self.gaze_task = None
+
+        self.gait = GaitGenerator(self.robot, self.params.gait)
+        self.estimator = StateEstimator(self.gait.omega)
+        self.stabilizer = Stabilizer(self.params.stabilizer)
+        self._ankle_idx = {s: (JOINT_NAMES.index(f"{s}_ankle_roll"), JOINT_NAMES.index(f"{s}_ankle_pitch"))
+                           for s in ("left", "right")}
+        self.com_height = self.params.gait.com_height
+        self._com_height_target = self.com_height
+        self.limiter = None
+        self.torque_limits: np.ndarray | None = None
+        self.state = ControlState.STARTING
+        self.fall_reason: str | None = None
+        self._t0 = frame.stamp
+        self._start_com = np.array(self.robot.com_world())
+        self.dcm_error = np.zeros(2)
+        self._dcm_out_time = 0.0
+        self._prev_base = np.array(self.robot.get_T_world_fbase())
+        self._hand_close = {"left": False, "right": False}
+        self.status: ControlStatus | None = None
+        self.landing_log: list[tuple[Footstep, np.ndarray]] = []
+
+    # --- skill API -----------------------------------------------------------------------------
+    def walk(self, footsteps: Sequence[Footstep]) -> None:
+        """Walk a footstep list (gait frame); while walking, replaces the remaining footsteps."""
+        self._require_upright()
+        self.gait.walk(footsteps)
+
+    def walk_velocity(self, vx: float, vy: float, wz: float) -> None:
+        self._require_upright()
+        self.gait.walk_velocity(vx, vy, wz)
+
+    def replace_footsteps(self, footsteps: Sequence[Footstep]) -> bool:
+        """Replace the footsteps after the one in flight (online footstep correction)."""
+        return self.gait.replace_remaining(list(footsteps))
+
+    def stop(self) -> None:
+        """Finish the current step, bring the feet together and stand."""
+        self.gait.stop()
+
+    def move_hand(self, side: str, T_target: np.ndarray, duration: float, frame: str = "gait") -> None:
+        """Move the palm to ``T_target`` (4x4, in ``frame``: "gait" or "base") over ``duration`` s."""
+        self.hands.move(side, T_target, duration, self._now(), frame)
+
+    def move_hand_path(self, side: str, waypoints: Sequence[np.ndarray], durations: Sequence[float],
+                       frame: str = "gait") -> None:
+        self.hands.move_path(side, list(waypoints), list(durations), self._now(), frame)
+
+    def release_hand_target(self, side: str) -> None:
+        """Hand back to the posture task (arm goes to its rest posture)."""
+        self.hands.clear(side)
+
+    def set_hand_impedance(self, side: str, enabled: bool) -> None:
+        self.hands.set_impedance(side, enabled)
+
+    def grasp(self, side: str) -> None:
+        self._hand_close[side] = True
+
+    def release(self, side: str) -> None:
+        self._hand_close[side] = False
+
+    def look_at(self, point: np.ndarray | None) -> None:
+        """Point the head camera at ``point`` (gait frame); None returns the head to rest."""
+        if point is None:
+            if self.gaze_task is not None:
+                self.solver.remove_task(self.gaze_task)
+                self.gaze_task = None
+            return
+        self._gaze_point = np.asarray(point, dtype=float)
+        if self.gaze_task is None:
+            self.gaze_task = self.solver.add_axisalign_task("head_camera", np.array([1.0, 0, 0]), np.array([1.0, 0, 0]))
+            self.gaze_task.configure("gaze", "soft", 0.5)
+
+    def go_to_posture(self, name: str) -> None:
+        if name not in POSTURES:
+            raise ValueError(f"unknown posture {name!r}; known: {', '.join(POSTURES)} "
+                             "('seated' needs a vehicle seat and the drive skill, which do not exist yet)")
+        if self.gait.walking:
+            raise ValueError("cannot change posture while walking; stop first")
+        self._com_height_target = POSTURES[name]
+
+    def set_torque_limits(self, tau_max: np.ndarray | None) -> None:
+        """Per-joint torque limits from the thermal estimator (None: no limiting)."""
+        if tau_max is not None:
+            tau_max = np.asarray(tau_max, dtype=float)
+            if tau_max.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(tau_max)):
+                raise ValueError("torque limits must be finite, one per joint")
+            if self.limiter is None:
+                self.limiter = make_thermal_limiter()
+        self.torque_limits = tau_max
+
+    # --- the tick ------------------------------------------------------------------------------
+    def tick(self) -> ControlStatus:
+        """One control period: read, estimate, plan, solve, write. Does not advance the backend."""
+        t_start = time.perf_counter()
+        frame = self.io.read()
+        now = frame.stamp
+        if self.state is ControlState.FALLEN:
+            return self._publish(now, None, t_start)
+        g = self.gait.step(self.dt)
+        R_model = np.array(self.robot.get_T_world_fbase())[:3, :3]
+        measured = self.estimator.update(frame.q, frame.dq, frame.imu.orientation, frame.imu.gyro, frame.wrenches,
+                                         g.T_left, g.T_right, R_model, self.dt)
+        dcm_error = measured.dcm_error
+        self.dcm_error = dcm_error
+        self._check_fall(measured, dcm_error)
+        if self.state is ControlState.FALLEN:
+            return self._publish(now, measured, t_start)
+
+        com_ref = g.com.copy()
+        # Posture changes (crouch/stand) move the CoM height gently while standing.
+        self.com_height += float(np.clip(self._com_height_target - self.com_height, -0.1 * self.dt, 0.1 * self.dt))
+        com_ref[2] += self.com_height - self.params.gait.com_height
+        if self.state is ControlState.STARTING:
+            a = min(1.0, (now - self._t0) / self.params.start_duration)
+            s = a * a * (3 - 2 * a)
+            com_ref = (1 - s) * self._start_com + s * com_ref
+            if a >= 1.0:
+                self.state = ControlState.STANDING
+        self.tasks.update_tasks(g.T_left, g.T_right, com_ref, g.trunk_rotation)
+        self.hands.update(now, np.array(self.robot.get_T_world_fbase()), frame.wrenches, self.dt)
+        if self.gaze_task is not None:
+            cam = np.array(self.robot.get_T_world_frame("head_camera"))[:3, 3]
+            d = self._gaze_point - cam
+            n = np.linalg.norm(d)
+            if n > 1e-3:
+                self.gaze_task.targetAxis_world = d / n
+        self.robot.update_kinematics()
+        self.solver.solve(True)
+        # Keep the model's stance foot flat at its planned height so the floating base cannot
+        # drift (PlaCo's ensure_on_floor, but at the footstep's z): x, y, yaw stay the IK's own.
+        if g.support != "both":
+            sole = f"{g.support}_foot"
+            T = np.array(self.robot.get_T_world_frame(sole))
+            yaw = math.atan2(T[1, 0], T[0, 0])
+            c, s = math.cos(yaw), math.sin(yaw)
+            T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+            T[2, 3] = (g.T_left if g.support == "left" else g.T_right)[2, 3]
+            self.robot.set_T_world_frame(sole, T)
+            self.robot.update_kinematics()
+
+        q_ref = self.robot.state.q[self._qidx].copy()
+        if self.state is not ControlState.STARTING:
+            st = self.stabilizer.update(self.gait.zmp_reference(), dcm_error, {"left": g.T_left, "right": g.T_right},
+                                        frame.wrenches, self.dt)
+            for side, (roll, pitch) in st.ankle_offsets.items():
+                i_roll, i_pitch = self._ankle_idx[side]
+                q_ref[i_roll] += roll
+                q_ref[i_pitch] += pitch
+        if self.limiter is not None and self.torque_limits is not None:
+            q_ref = self.limiter.update(q_ref, frame.tau, self.torque_limits, self.dt)
+        q_ref = np.clip(q_ref, self._lower + 1e-6, self._upper - 1e-6)
+        self.io.write(JointCommand(q_ref=q_ref, hand_close=dict(self._hand_close)))
+        if self.gait.walking:
+            self.state = ControlState.WALKING
+        elif self.state is ControlState.WALKING:
+            self.state = ControlState.STANDING
+        return self._publish(now, measured, t_start, g)
+
+    # --- internals -----------------------------------------------------------------------------
+    def _now(self) -> float:
+        return self.io.time
+
+    def _require_upright(self) -> None:
+        if self.state is ControlState.FALLEN:
+            raise RuntimeError(f"the robot has fallen ({self.fall_reason}); it cannot walk")
+
+    def _sync_model_to(self, q: np.ndarray) -> None:
+        """Start the commanded model at the measured joints, feet on the gait frame's floor."""
+        for name, v in zip(JOINT_NAMES, q):
+            self.robot.set_joint(name, float(v))
+        self.robot.update_kinematics()
+        TL = np.array(self.robot.get_T_world_left())
+        TR = np.array(self.robot.get_T_world_right())
+        mid = (TL[:3, 3] + TR[:3, 3]) / 2
+        yaw = math.atan2(TL[1, 0] + TR[1, 0], TL[0, 0] + TR[0, 0])
+        T_mid = np.eye(4)
+        c, s = math.cos(yaw), math.sin(yaw)
+        T_mid[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        T_mid[:3, 3] = [mid[0], mid[1], min(TL[2, 3], TR[2, 3])]
+        self.robot.set_T_world_fbase(np.linalg.inv(T_mid) @ np.array(self.robot.get_T_world_fbase()))
+        self.robot.update_kinematics()
+
+    def _check_fall(self, m: MeasuredState, dcm_error: np.ndarray) -> None:
+        """A fall: the pelvis tilted past the limit, or the capture point stayed outside the
+        recoverable band for ``fall_dcm_time`` (a landing jolt spikes it for a few ticks)."""
+        reason = None
+        err = float(np.linalg.norm(dcm_error))
+        self._dcm_out_time = self._dcm_out_time + self.dt if err > self.params.fall_dcm_error else 0.0
+        if m.tilt > self.params.fall_tilt:
+            reason = f"pelvis tilted {math.degrees(m.tilt):.0f} deg (limit {math.degrees(self.params.fall_tilt):.0f})"
+        elif self._dcm_out_time > self.params.fall_dcm_time:
+            reason = (f"capture point {100 * err:.0f} cm off for {self._dcm_out_time:.2f} s: "
+                      "the CoM left the support")
+        if reason is not None:
+            self.state = ControlState.FALLEN
+            self.fall_reason = reason
+            self.gait.trajectory = None
+            log.warning("fall detected: %s", reason)
+
+    def _publish(self, now: float, measured: MeasuredState | None, t_start: float,
+                 g: GaitTargets | None = None) -> ControlStatus:
+        T = np.array(self.robot.get_T_world_fbase())
+        P = self._prev_base
+        # Base velocity of the commanded model, in the base frame (the gait's target velocity).
+        R = T[:3, :3]
+        v = R.T @ (T[:3, 3] - P[:3, 3]) / self.dt
+        dR = P[:3, :3].T @ R
+        w = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2 * self.dt)
+        self._prev_base = T
+        self.status = ControlStatus(
+            stamp=now, state=self.state, fall_reason=self.fall_reason,
+            support=g.support if g is not None else "both",
+            target_base_velocity=np.concatenate([v, w]), target_waist_height=float(T[2, 3]),
+            target_base_pose=T, measured=measured, remaining_footsteps=len(self.gait.remaining_footsteps()),
+            tick_seconds=time.perf_counter() - t_start)
+        return self.status

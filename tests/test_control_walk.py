@@ -1,0 +1,108 @@
+"""The whole-body controller walks the simulated robot by pushing on the floor (acceptance, issue 3).
+
+Every trial runs the controller on the sensor frame only; ground truth scores it. Seeds change
+the sensor noise (and the scene where it is randomised).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from keizoku.benchmarks.walking import make_robot, step, towards, walk_trial
+from keizoku.control.footsteps import Footstep
+
+SEEDS = range(10)
+# Thesis ch. 6 §2.1: a biped stabiliser accepts about +-4 cm landing height and +-3 deg tilt.
+LANDING_Z = 0.04
+LANDING_TILT = 3.0
+END_ERROR = 0.10
+
+
+def _check(result, min_landings):
+    assert not result.fell, result.fall_reason
+    assert len(result.landings) >= min_landings
+    assert result.max_landing_height_error_m <= LANDING_Z
+    assert result.max_landing_tilt_deg <= LANDING_TILT
+    assert result.end_error_m <= END_ERROR, f"walk ended {result.end_error_m:.3f} m from its plan"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_walks_5m_forward(seed):
+    result = walk_trial(towards(5.0), seed=seed)
+    _check(result, 25)
+    assert max(l.xy_error_m for l in result.landings) < 0.08
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_walks_2m_backward(seed):
+    _check(walk_trial(towards(-2.0), seed=seed), 10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_walks_1m_sideways(seed):
+    _check(walk_trial(towards(0.0, 1.0), seed=seed), 10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_turns_90_degrees_in_place(seed):
+    result = walk_trial(towards(0.0, 0.0, math.pi / 2), seed=seed)
+    _check(result, 6)
+    assert abs(result.end_yaw_error_deg) < 3.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_stands_60s_under_the_controller(seed):
+    sim, wbc = make_robot("drc_indoor", seed)
+    start = sim.ground_truth().base_position.copy()
+    assert step(sim, wbc, 60.0)
+    assert not sim.fell()
+    assert np.linalg.norm(sim.ground_truth().base_position[:2] - start[:2]) < 0.1
+
+
+def test_stabilizer_makes_the_difference_under_a_push():
+    """A 450 N, 0.1 s side push mid-walk: with the stabiliser the walk still ends on its plan."""
+    def push(sim):
+        bid = sim.model.body("base_link").id
+        sim.data.xfrc_applied[bid, 1] = 450.0 if 5.0 <= sim.time < 5.1 else 0.0
+
+    on = walk_trial(towards(3.0), seed=0, disturbance=push)
+    sim, wbc = make_robot("flat", 0)
+    wbc.stabilizer.params.enabled = False
+    off = walk_trial(towards(3.0), sim=sim, wbc=wbc, disturbance=push)
+    assert not on.fell and on.end_error_m < END_ERROR
+    assert off.fell or off.end_error_m > 2 * on.end_error_m
+
+
+def test_stop_finishes_the_step_and_stands():
+    sim, wbc = make_robot("flat", 1)
+    assert step(sim, wbc, 2.0)
+    wbc.walk_velocity(0.2, 0.0, 0.0)
+    assert step(sim, wbc, 4.0)
+    assert wbc.gait.walking
+    wbc.stop()
+    # The step in flight, the other foot beside it, and the end double support (1.4 s).
+    assert step(sim, wbc, 4.5)
+    assert not wbc.gait.walking and wbc.state.value == "standing"
+    left, right = wbc.gait.standing_feet()
+    assert abs(math.hypot(left.x - right.x, left.y - right.y) - wbc.params.gait.feet_spacing) < 0.02
+
+
+def test_replacing_footsteps_while_walking_changes_the_landings():
+    sim, wbc = make_robot("flat", 2)
+    assert step(sim, wbc, 2.0)
+    left, right = wbc.gait.standing_feet()
+    plan = towards(2.0)(left, right)
+    wbc.walk(plan)
+    assert step(sim, wbc, 2.5)
+    remaining = wbc.gait.remaining_footsteps()
+    shifted = [Footstep(f.side, f.x, f.y + 0.1, f.yaw, f.z) for f in remaining[1:]]
+    assert wbc.replace_footsteps(shifted) in (True, False)
+    assert step(sim, wbc, 12.0)
+    left, right = wbc.gait.standing_feet()
+    assert (left.y + right.y) / 2 == pytest.approx(0.1, abs=0.02)
