@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from keizoku.benchmarks.walking import make_robot, step, towards, walk_trial
+from keizoku.benchmarks.walking import hold_box, make_robot, step, step_plan, towards, walk_trial
 from keizoku.control.footsteps import Footstep
 
 SEEDS = range(10)
@@ -63,6 +63,42 @@ def test_stands_60s_under_the_controller(seed):
     assert step(sim, wbc, 60.0)
     assert not sim.fell()
     assert np.linalg.norm(sim.ground_truth().base_position[:2] - start[:2]) < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_walks_up_and_down_a_step(seed):
+    """The step scene's block is 0.10-0.15 m high, drawn by the seed."""
+    sim, wbc = make_robot("step", seed)
+    p = sim.scene.params
+    result = walk_trial(step_plan(p["step_x"], p["step_depth"], p["step_height"]), sim=sim, wbc=wbc)
+    _check(result, 8)
+    on_top = [l for l in result.landings][-4:-2]
+    assert all(abs(l.z_error_m) < LANDING_Z for l in on_top)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_walks_5m_carrying_the_box_with_both_hands(seed):
+    sim, wbc = make_robot("table", seed)
+    assert step(sim, wbc, 1.6)
+    assert hold_box(sim, wbc), sim.read().hand_state
+    result = walk_trial(towards(5.0), sim=sim, wbc=wbc, settle_s=0.3)
+    _check(result, 25)
+    assert sim.read().hand_state == {"left": "holding", "right": "holding"}
+    assert sim.data.xpos[sim.model.body("box").id][2] > 0.9  # still up in the hands
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_walks_through_the_door_frame(seed):
+    sim, wbc = make_robot("drc_indoor", seed)
+    p = sim.scene.params
+    hinge = sim.model.joint(sim.scene.objects["door_hinge"])
+    sim.data.qpos[hinge.qposadr[0]] = math.radians(95.0)  # set-up: the door stands open
+    result = walk_trial(towards(p["door_x"] + 1.5, p["door_y"]), sim=sim, wbc=wbc)
+    _check(result, 15)
+    assert sim.ground_truth().base_position[0] > p["door_x"] + 1.0
 
 
 def test_stabilizer_makes_the_difference_under_a_push():

@@ -182,3 +182,70 @@ def bench_walk(distance: float = 10.0, seed: int = 0, scene: str = "flat") -> di
         "distance_m": distance,
         "scene": scene,
     }
+
+
+def step_plan(step_x: float, step_depth: float, step_height: float, origin_x: float = 0.025,
+              spacing: float = 0.2) -> Callable[[Footstep, Footstep], list[Footstep]]:
+    """Up onto a step block and down its far side (a pre-planned sequence, as in thesis ch. 6 §2.4).
+
+    ``step_x`` is the near edge in the world; the gait frame starts at the feet's midpoint, which
+    stands ``origin_x`` ahead of the world origin (the soles sit ahead of the ankles).
+    """
+    def plan(left: Footstep, right: Footstep) -> list[Footstep]:
+        edge = step_x - origin_x
+        steps, side = [], "left"
+
+        def put(x: float, z: float) -> None:
+            nonlocal side
+            steps.append(Footstep(side, x, spacing / 2 if side == "left" else -spacing / 2, 0.0, z))
+            side = "right" if side == "left" else "left"
+
+        x = 0.0
+        while x + 0.2 <= edge - 0.3 + 1e-9:  # walk up to the toes ~20 cm from the edge
+            x += 0.2
+            put(x, 0.0)
+        for _ in range(2):
+            put(edge + 0.17, step_height)  # heels 4.5 cm past the near edge
+        for _ in range(2):
+            put(edge + step_depth + 0.17, 0.0)
+        return steps
+    return plan
+
+
+def hold_box(sim: SimBackend, wbc: WholeBodyController, settle_s: float = 2.5) -> bool:
+    """Test set-up: put both palms in the carry pose and the box between them, then close the hands.
+
+    The box is placed where its grasp frames meet the palms (simulator internals: a set-up step
+    for controller trials, not a skill); the grasp itself still engages only within tolerance.
+    Returns True when both hands report "holding".
+    """
+    import mujoco
+
+    from keizoku.sim.scenes import BOX_SIZE
+
+    half = BOX_SIZE[0] / 2
+    for side, sy in (("left", 1.0), ("right", -1.0)):
+        T = np.eye(4)
+        # Palm z (its normal) points into the box, fingers forward: the sides of the box.
+        T[:3, :3] = np.array([[1.0, 0, 0], [0, 0, sy], [0, -sy, 0]]).T
+        T[:3, 3] = [0.42, sy * half, 0.12]
+        wbc.move_hand(side, T, 2.0, frame="base")
+    if not step(sim, wbc, settle_s):
+        return False
+    m, d = sim.model, sim.data
+    palm, site = m.site("left_palm").id, m.site("box_grasp_left").id
+    jnt = m.joint(sim.scene.objects["box_joint"])
+    R_site = np.zeros(9)
+    mujoco.mju_quat2Mat(R_site, m.site_quat[site])
+    R_box = d.site_xmat[palm].reshape(3, 3) @ R_site.reshape(3, 3).T
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, R_box.reshape(-1))
+    adr, dof = jnt.qposadr[0], jnt.dofadr[0]
+    d.qpos[adr:adr + 3] = d.site_xpos[palm] - R_box @ m.site_pos[site]
+    d.qpos[adr + 3:adr + 7] = quat
+    d.qvel[dof:dof + 6] = 0.0
+    mujoco.mj_forward(m, d)
+    wbc.grasp("left")
+    wbc.grasp("right")
+    ok = step(sim, wbc, 0.5)
+    return ok and all(v == "holding" for v in sim.read().hand_state.values())

@@ -101,6 +101,7 @@ class GaitGenerator:
         self.t = 0.0
         self._velocity_cmd: tuple[float, float, float] | None = None
         self._pending: list[Footstep] | None = None
+        self._swing_start: dict[str, tuple[float, np.ndarray]] = {}
         self._stand_feet = (Footstep.from_matrix("left", robot.get_T_world_left()),
                             Footstep.from_matrix("right", robot.get_T_world_right()))
         self.planned: list[Footstep] = []  # not yet landed, the one in flight first
@@ -182,9 +183,51 @@ class GaitGenerator:
         tt = min(self.t, tr.t_end)
         com = np.array(tr.get_p_world_CoM(tt))
         com[2] = self._support_height(tt) + self.params.com_height
-        support = "both" if tr.support_is_both(tt) else str(tr.support_side(tt))
-        return GaitTargets(np.array(tr.get_T_world_left(tt)), np.array(tr.get_T_world_right(tt)), com,
-                           np.array(tr.get_v_world_CoM(tt)), np.array(tr.get_R_world_trunk(tt)), support, True)
+        both = tr.support_is_both(tt)
+        support = "both" if both else str(tr.support_side(tt))
+        feet = {"left": np.array(tr.get_T_world_left(tt)), "right": np.array(tr.get_T_world_right(tt))}
+        if not both:
+            flying = other(support)
+            feet[flying][:3, 3] = self._swing_position(tt, flying)
+        return GaitTargets(feet["left"], feet["right"], com, np.array(tr.get_v_world_CoM(tt)),
+                           np.array(tr.get_R_world_trunk(tt)), support, True)
+
+    def _swing_position(self, t: float, side: str) -> np.ndarray:
+        """Swing-foot position: rise, travel, descend, clearing ``step_height`` above the higher end.
+
+        PlaCo's swing cubic peaks at an absolute height (``walk_foot_height`` above z = 0) and moves
+        the foot forward while it rises: fine on flat floor, but onto or off a step the toe would
+        hit the edge. Here the foot lifts mostly before it travels and lands straight down. The
+        lift-off pose and time are recorded when the swing begins, so a replan mid-swing (new
+        landing) continues from where the foot is.
+        """
+        tr = self.trajectory
+        t_support = float(tr.get_support(t).t_start)
+        rec = self._swing_start.get(side)
+        if rec is None or abs(rec[0] - t_support) > 1e-6:
+            prev = tr.get_support(t_support - 1e-4)
+            if prev.is_both() or str(prev.side()) == side:
+                start = np.array(prev.footstep_frame(_SIDE[side]))[:3, 3]
+            else:  # unknown history: start from the commanded foot now
+                start = np.array(tr.get_T_world_left(t) if side == "left" else tr.get_T_world_right(t))[:3, 3]
+            rec = self._swing_start[side] = (t_support, start)
+        t0, start = rec
+        t1 = tr.get_part_t_end(t)
+        end = np.array(tr.get_next_support(t, 1).footstep_frame(_SIDE[side]))[:3, 3]
+        s = (t - t0) / max(t1 - t0, 1e-6)
+        rise = abs(end[2] - start[2]) > 0.02
+        a, b = (0.25, 0.85) if rise else (0.1, 0.9)
+        h = _smooth((s - a) / (b - a))
+        apex = max(start[2], end[2]) + self.params.step_height
+        if s < 0.4:
+            z = start[2] + (apex - start[2]) * _smooth(s / 0.4)
+        elif s < 0.6:
+            z = apex
+        else:
+            z = apex + (end[2] - apex) * _smooth((s - 0.6) / 0.4)
+        p = start + h * (end - start)
+        p[2] = z
+        return p
 
     def zmp_reference(self) -> np.ndarray:
         """(2,) the planned ZMP now (the LIPM's: CoM minus CoM acceleration / omega^2)."""
@@ -292,28 +335,40 @@ class GaitGenerator:
         return steps
 
     def _support_height(self, t: float) -> float:
-        """Sole height under the CoM: the stance foot's, blended across double supports."""
+        """Sole height the CoM height is measured from.
+
+        Single support: the stance foot's, lowered during a step down by ``DESCENT`` of the drop so
+        the swing leg can reach the lower floor; double support: blended from there to the new
+        stance foot (the mean of both feet at the start and end of a walk). Stepping up keeps the
+        body low until the raised foot bears weight.
+        """
         tr = self.trajectory
-        s = tr.get_support(t)
-        if not s.is_both():
-            return float(np.array(s.footstep_frame(s.side()))[2, 3])
-        zl = float(np.array(s.footstep_frame(_SIDE["left"]))[2, 3])
-        zr = float(np.array(s.footstep_frame(_SIDE["right"]))[2, 3])
-        if s.start or s.end:
+        sup = tr.get_support(t)
+        t0, t1 = tr.get_part_t_start(t), tr.get_part_t_end(t)
+        a = (t - t0) / max(t1 - t0, 1e-6)
+        if not sup.is_both():
+            return self._single_support_height(sup, tr.get_next_support(t, 1), a)
+        zl = float(np.array(sup.footstep_frame(_SIDE["left"]))[2, 3])
+        zr = float(np.array(sup.footstep_frame(_SIDE["right"]))[2, 3])
+        if sup.start:
             return (zl + zr) / 2
         # The previous support, found through get_support(): PlaCo 0.10.2's get_prev_support()
         # assigns through a reference into the trajectory's parts and corrupts the trajectory
         # (the double support it is called from becomes a copy of the single support before it).
-        t0 = tr.get_part_t_start(t)
         prev = tr.get_support(t0 - 1e-4)
         if prev.is_both():
             return (zl + zr) / 2
-        # From the previous stance foot to the one that just landed.
-        t1 = tr.get_part_t_end(t)
-        a = _smooth((t - t0) / max(t1 - t0, 1e-6))
-        z_prev = float(np.array(prev.footstep_frame(prev.side()))[2, 3])
-        z_next = zl if str(prev.side()) == "right" else zr
-        return (1 - a) * z_prev + a * z_next
+        z_from = self._single_support_height(prev, sup, 1.0)
+        z_to = (zl + zr) / 2 if sup.end else (zl if str(prev.side()) == "right" else zr)
+        return z_from + (z_to - z_from) * _smooth(a)
+
+    DESCENT = 0.5
+
+    def _single_support_height(self, sup, nxt, a: float) -> float:
+        side = str(sup.side())
+        z_st = float(np.array(sup.footstep_frame(sup.side()))[2, 3])
+        z_land = float(np.array(nxt.footstep_frame(_SIDE[other(side)]))[2, 3])
+        return z_st - self.DESCENT * max(0.0, z_st - z_land) * _smooth(a)
 
     def _finish(self) -> None:
         tr = self.trajectory

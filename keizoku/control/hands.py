@@ -82,8 +82,8 @@ class _Motion:
 class HandController:
     """Palm frame tasks on PlaCo's solver, one per hand while a target is active."""
 
-    def __init__(self, solver: placo.KinematicsSolver, robot: placo.HumanoidRobot):
-        self.solver, self.robot = solver, robot
+    def __init__(self, solver: placo.KinematicsSolver, robot: placo.HumanoidRobot, weight: float = 1.0):
+        self.solver, self.robot, self.weight = solver, robot, weight
         self.tasks: dict[str, object] = {}
         self.motions: dict[str, _Motion] = {}
         self.impedance: dict[str, Impedance | None] = {"left": None, "right": None}
@@ -116,7 +116,7 @@ class HandController:
         self.motions[side] = _Motion([start] + [np.asarray(T, dtype=float) for T in waypoints], now, times, frame)
         if side not in self.tasks:
             task = self.solver.add_frame_task(f"{side}_palm", start if frame == "gait" else T_wb @ start)
-            task.configure(f"{side}_palm", "soft", 1.0, 1.0)
+            task.configure(f"{side}_palm", "soft", self.weight, self.weight)
             self.tasks[side] = task
 
     def set_impedance(self, side: str, enabled: bool) -> None:

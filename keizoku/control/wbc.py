@@ -33,15 +33,18 @@ from keizoku.control.hands import HandController
 from keizoku.control.stabilizer import Stabilizer, StabilizerParams
 from keizoku.control.state import MeasuredState, StateEstimator
 from keizoku.control.torque_limiter import TorqueLimiter, limiter_params_from_servo
-from keizoku.robot.description import DRIVES, JOINT_NAMES, JOINTS, SERVO_GAINS, URDF_PATH
+from keizoku.robot.description import DRIVES, JOINT_NAMES, JOINTS, SERVO_GAINS, STAND_POSTURE, URDF_PATH
 from keizoku.robot_io import JointCommand, RobotIO
 
 log = logging.getLogger(__name__)
 
 
 UPPER_BODY = [j.name for j in JOINTS if not any(k in j.name for k in ("hip", "knee", "ankle"))]
-ARM_PREFIXES = {"left": "left_", "right": "right_"}
 ARM_WORDS = ("collar", "shoulder", "elbow", "wrist")
+
+
+def _is_arm(name: str) -> bool:
+    return any(w in name for w in ARM_WORDS)
 
 
 def make_thermal_limiter(tau_c: float = 0.1, margin: float = 10.0) -> TorqueLimiter:
@@ -65,6 +68,7 @@ class ControlState(enum.Enum):
 
 
 POSTURES = {"stand": 1.02, "crouch": 0.84}
+W_FEET, W_COM, W_TRUNK, W_HAND, W_POSTURE = 100.0, 100.0, 10.0, 10.0, 1.0
 
 
 @dataclass
@@ -76,9 +80,7 @@ class ControllerParams:
     fall_dcm_error: float = 0.25  # m: the DCM this far from the commanded one ...
     fall_dcm_time: float = 0.3  # s: ... for this long cannot be recovered
     arm_posture: dict = field(default_factory=lambda: {
-        "right_shoulder_pitch": 0.20, "right_shoulder_roll": -0.35, "right_elbow": -0.60,
-        "left_shoulder_pitch": 0.20, "left_shoulder_roll": 0.35, "left_elbow": -0.60,
-        "waist_pitch": 0.03})
+        k: v for k, v in STAND_POSTURE.items() if not any(w in k for w in ("hip", "knee", "ankle"))})
 
 
 @dataclass(frozen=True)
@@ -119,12 +121,23 @@ class WholeBodyController:
         self._sync_model_to(frame.q)
         self.tasks = placo.WalkTasks()
         self.tasks.initialize_tasks(self.solver, self.robot)
-        self.posture_task = self.solver.add_joints_task()
-        self._posture = {n: float(frame.q[i]) for i, n in enumerate(JOINT_NAMES) if n in UPPER_BODY}
-        self._posture.update(self.params.arm_posture)
-        self.posture_task.set_joints(self._posture)
-        self.posture_task.configure("posture", "soft", 1.0)
-        self.hands = HandController(self.solver, self.robot)
+        # Task priorities by weight: the feet and the CoM carry the robot and must win over the
+        # hands (a hand reaching forward must not pull the body off its feet), the trunk stays
+        # upright, the posture only regularises what is left.
+        self.tasks.left_foot_task.configure("left_foot", "soft", W_FEET, W_FEET)
+        self.tasks.right_foot_task.configure("right_foot", "soft", W_FEET, W_FEET)
+        self.tasks.com_task.configure("com", "soft", W_COM)
+        self.tasks.trunk_orientation_task.configure("trunk", "soft", W_TRUNK)
+        posture = {n: float(frame.q[i]) for i, n in enumerate(JOINT_NAMES) if n in UPPER_BODY}
+        posture.update(self.params.arm_posture)
+        self._posture = posture
+        # One posture task for the torso and head, one per arm: an arm's is lifted while its hand
+        # has a target, so the rest posture does not fight the reach.
+        self.posture_task = self._joints_task({n: v for n, v in posture.items() if not _is_arm(n)})
+        self._arm_posture: dict[str, object | None] = {
+            side: self._joints_task({n: v for n, v in posture.items() if _is_arm(n) and n.startswith(side)})
+            for side in ("left", "right")}
+        self.hands = HandController(self.solver, self.robot, W_HAND)
         self.gaze_task = None
 
         self.gait = GaitGenerator(self.robot, self.params.gait)
@@ -167,15 +180,22 @@ class WholeBodyController:
 
     def move_hand(self, side: str, T_target: np.ndarray, duration: float, frame: str = "gait") -> None:
         """Move the palm to ``T_target`` (4x4, in ``frame``: "gait" or "base") over ``duration`` s."""
-        self.hands.move(side, T_target, duration, self._now(), frame)
+        self.move_hand_path(side, [T_target], [duration], frame)
 
     def move_hand_path(self, side: str, waypoints: Sequence[np.ndarray], durations: Sequence[float],
                        frame: str = "gait") -> None:
         self.hands.move_path(side, list(waypoints), list(durations), self._now(), frame)
+        task = self._arm_posture.get(side)
+        if task is not None:
+            self.solver.remove_task(task)
+            self._arm_posture[side] = None
 
     def release_hand_target(self, side: str) -> None:
         """Hand back to the posture task (arm goes to its rest posture)."""
         self.hands.clear(side)
+        if self._arm_posture.get(side) is None:
+            self._arm_posture[side] = self._joints_task(
+                {n: v for n, v in self._posture.items() if _is_arm(n) and n.startswith(side)})
 
     def set_hand_impedance(self, side: str, enabled: bool) -> None:
         self.hands.set_impedance(side, enabled)
@@ -285,6 +305,12 @@ class WholeBodyController:
         return self._publish(now, measured, t_start, g)
 
     # --- internals -----------------------------------------------------------------------------
+    def _joints_task(self, targets: dict):
+        task = self.solver.add_joints_task()
+        task.set_joints(targets)
+        task.configure("posture", "soft", W_POSTURE)
+        return task
+
     def _now(self) -> float:
         return self.io.time
 

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+import numpy as np
+
 URDF_PATH = Path(__file__).with_name("jaxon_like.urdf")
 ROTOR_INERTIA_KGM2 = 3.33e-6  # Maxon EC-4pole 30 (200 W), appendix A.1
 
@@ -100,6 +102,7 @@ class JointSpec:
     drive: str
     thesis_name: str
     hrpsys_name: str
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)  # fixed rotation of the joint frame
 
     @property
     def lower(self) -> float:
@@ -230,8 +233,12 @@ def _arm(side: str) -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]]:
         if side == "left":
             lo, hi = _mirror(lo, hi, axis)
         child = f"{side}_{suffix}_link"
+        # Table 2's shoulder roll never reaches 0 (right: -180..-15.8 deg): JAXON's zero is not
+        # "arm hanging straight". Its frame here is turned 20 deg toward the body, so the range's
+        # end lets the arm hang about 4 deg inward and two hands can meet in front of the chest.
+        rpy = (-s * math.radians(20.0), 0.0, 0.0) if suffix == "shoulder_roll" else (0.0, 0.0, 0.0)
         joints.append(JointSpec(f"{side}_{suffix}", parent, child, xyz, axis, lo, hi, "small",
-                                f"{side} {thesis}", f"{p}ARM_JOINT{i}"))
+                                f"{side} {thesis}", f"{p}ARM_JOINT{i}", rpy))
         parent = child
     links = [
         LinkSpec(f"{side}_collar_yaw_link", 1.5, "box", (0.08, 0.12, 0.08), (0, s * 0.06, 0), collide=False, color=DARK),
@@ -289,6 +296,17 @@ def _torso_and_head() -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]
     return joints, links, frames
 
 
+# The standing posture the robot starts in and the servo holds: knees bent so the stabiliser has
+# room, arms away from the body (the right shoulder roll range ends at -15.8 deg).
+STAND_POSTURE: dict[str, float] = {
+    "right_hip_pitch": -0.35, "right_knee": 0.70, "right_ankle_pitch": -0.35,
+    "left_hip_pitch": -0.35, "left_knee": 0.70, "left_ankle_pitch": -0.35,
+    "waist_pitch": 0.03,
+    "right_shoulder_pitch": 0.20, "right_shoulder_roll": -0.40, "right_elbow": -0.60,
+    "left_shoulder_pitch": 0.20, "left_shoulder_roll": 0.40, "left_elbow": -0.60,
+}
+
+
 def robot_parts() -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]]:
     """All joints (in the thesis's order: legs, torso, head, arms), links and fixed frames."""
     joints, links, frames = [], [], []
@@ -302,6 +320,15 @@ def robot_parts() -> tuple[list[JointSpec], list[LinkSpec], list[FixedFrame]]:
 JOINTS, LINKS, FRAMES = robot_parts()
 JOINT_NAMES: tuple[str, ...] = tuple(j.name for j in JOINTS)
 THESIS_NAMES: dict[str, tuple[str, str]] = {j.name: (j.thesis_name, j.hrpsys_name) for j in JOINTS}
+
+
+def stand_posture() -> np.ndarray:
+    """The standing joint configuration, in ``JOINTS`` order, inside every joint's range."""
+    q = np.array([STAND_POSTURE.get(j.name, 0.0) for j in JOINTS])
+    lo = np.array([j.lower for j in JOINTS])
+    hi = np.array([j.upper for j in JOINTS])
+    return np.clip(q, lo + 1e-3, hi - 1e-3)
+
 
 
 def _box_inertia(m: float, x: float, y: float, z: float) -> tuple[float, float, float]:
@@ -370,7 +397,7 @@ def build_urdf() -> str:
         drive = DRIVES[j.drive]
         lines.append(
             f'  <joint name="{j.name}" type="revolute"><parent link="{j.parent}"/><child link="{j.child}"/>'
-            f'<origin xyz="{_f(j.xyz)}" rpy="0 0 0"/><axis xyz="{_f(j.axis)}"/>'
+            f'<origin xyz="{_f(j.xyz)}" rpy="{_f(j.rpy)}"/><axis xyz="{_f(j.axis)}"/>'
             f'<limit lower="{j.lower:.6f}" upper="{j.upper:.6f}" effort="{drive.torque_limit_nm:.6g}" velocity="6.0"/>'
             f"</joint>")
     for fr in frames:

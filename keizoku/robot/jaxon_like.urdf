@@ -113,7 +113,7 @@
     <inertial><origin xyz="0 0 0"/><mass value="1.5"/><inertia ixx="0.001875" ixy="0" ixz="0" iyy="0.0017375" iyz="0" izz="0.0017375"/></inertial>
     <visual><origin xyz="0 0 0" rpy="0 1.5708 0"/><geometry><cylinder radius="0.05" length="0.08"/></geometry><material name="right_shoulder_roll_link_mat"><color rgba="0.22 0.23 0.26 1"/></material></visual>
   </link>
-  <joint name="right_shoulder_roll" type="revolute"><parent link="right_shoulder_pitch_link"/><child link="right_shoulder_roll_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-3.141593" upper="-0.275762" effort="287.2" velocity="6.0"/></joint>
+  <joint name="right_shoulder_roll" type="revolute"><parent link="right_shoulder_pitch_link"/><child link="right_shoulder_roll_link"/><origin xyz="0 0 0" rpy="0.349066 0 0"/><axis xyz="1 0 0"/><limit lower="-3.141593" upper="-0.275762" effort="287.2" velocity="6.0"/></joint>
   <link name="right_shoulder_yaw_link">
     <inertial><origin xyz="0 0 -0.15"/><mass value="2.5"/><inertia ixx="0.0136875" ixy="0" ixz="0" iyy="0.0136875" iyz="0" izz="0.003375"/></inertial>
     <visual><origin xyz="0 0 -0.15" rpy="0 0 0"/><geometry><box size="0.09 0.09 0.24"/></geometry><material name="right_shoulder_yaw_link_mat"><color rgba="0.55 0.57 0.62 1"/></material></visual>
@@ -155,7 +155,7 @@
     <inertial><origin xyz="0 0 0"/><mass value="1.5"/><inertia ixx="0.001875" ixy="0" ixz="0" iyy="0.0017375" iyz="0" izz="0.0017375"/></inertial>
     <visual><origin xyz="0 0 0" rpy="0 1.5708 0"/><geometry><cylinder radius="0.05" length="0.08"/></geometry><material name="left_shoulder_roll_link_mat"><color rgba="0.22 0.23 0.26 1"/></material></visual>
   </link>
-  <joint name="left_shoulder_roll" type="revolute"><parent link="left_shoulder_pitch_link"/><child link="left_shoulder_roll_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="0.275762" upper="3.141593" effort="287.2" velocity="6.0"/></joint>
+  <joint name="left_shoulder_roll" type="revolute"><parent link="left_shoulder_pitch_link"/><child link="left_shoulder_roll_link"/><origin xyz="0 0 0" rpy="-0.349066 0 0"/><axis xyz="1 0 0"/><limit lower="0.275762" upper="3.141593" effort="287.2" velocity="6.0"/></joint>
   <link name="left_shoulder_yaw_link">
     <inertial><origin xyz="0 0 -0.15"/><mass value="2.5"/><inertia ixx="0.0136875" ixy="0" ixz="0" iyy="0.0136875" iyz="0" izz="0.003375"/></inertial>
     <visual><origin xyz="0 0 -0.15" rpy="0 0 0"/><geometry><box size="0.09 0.09 0.24"/></geometry><material name="left_shoulder_yaw_link_mat"><color rgba="0.55 0.57 0.62 1"/></material></visual>

@@ -12,7 +12,9 @@ settings in code. Choices and why:
   force-limited at the Table 1 torque limits: the hrpsys way of a position-controlled robot with
   no Python cost per physics step.
 * Foot/floor contact ``solref`` 0.005 s (stiffer than MuJoCo's default 0.02): a feasibility check
-  here halved walking tracking error with it; pyramidal friction cones with ``condim`` 3.
+  here halved walking tracking error with it; pyramidal friction cones with ``condim`` 4: rubber
+  soles resist twisting (torsional friction over a 2 cm patch), which keeps the stance foot from
+  yawing on the floor while the swing leg swings.
 * No self-collision (robot geoms have ``contype`` 2, ``conaffinity`` 1 and world geoms
   ``contype`` 1): whole-body IK keeps limbs apart, and it saves contact work every step.
 """
@@ -24,13 +26,13 @@ import math
 import mujoco
 import numpy as np
 
-from keizoku.robot.description import DRIVES, JOINTS, SERVO_GAINS, URDF_PATH
+from keizoku.robot.description import DRIVES, JOINTS, SERVO_GAINS, URDF_PATH, stand_posture  # noqa: F401
 
 ROBOT_CONTYPE = 2
 ROBOT_CONAFFINITY = 1
 PHYSICS_DT = 0.001
 FOOT_SOLREF = (0.005, 1.0)
-FOOT_FRICTION = (1.0, 0.005, 0.0001)
+FOOT_FRICTION = (1.0, 0.02, 0.0001)
 
 JOINT_DAMPING = 2.0  # N m s/rad, gear viscous loss
 JOINT_FRICTIONLOSS = 1.0  # N m, harmonic drive static friction
@@ -43,25 +45,6 @@ CAMERA_HEIGHT = 320
 CAMERA_HFOV_DEG = 80.0  # MultiSense SL: 80 x 45 deg; 640x320 gives 80 x 45.5 deg
 CAMERA_FOVY_DEG = math.degrees(2 * math.atan(math.tan(math.radians(CAMERA_HFOV_DEG) / 2)
                                              * CAMERA_HEIGHT / CAMERA_WIDTH))
-
-# The standing posture the robot starts in and the servo holds: knees bent so the stabiliser has
-# room, arms away from the body (the right shoulder roll range ends at -15.8 deg).
-STAND_POSTURE: dict[str, float] = {
-    "right_hip_pitch": -0.35, "right_knee": 0.70, "right_ankle_pitch": -0.35,
-    "left_hip_pitch": -0.35, "left_knee": 0.70, "left_ankle_pitch": -0.35,
-    "waist_pitch": 0.03,
-    "right_shoulder_pitch": 0.20, "right_shoulder_roll": -0.35, "right_elbow": -0.60,
-    "left_shoulder_pitch": 0.20, "left_shoulder_roll": 0.35, "left_elbow": -0.60,
-}
-
-
-def stand_posture() -> np.ndarray:
-    """The standing joint configuration, in ``JOINTS`` order, inside every joint's range."""
-    q = np.array([STAND_POSTURE.get(j.name, 0.0) for j in JOINTS])
-    lo = np.array([j.lower for j in JOINTS])
-    hi = np.array([j.upper for j in JOINTS])
-    return np.clip(q, lo + 1e-3, hi - 1e-3)
-
 
 def robot_spec(urdf_path=URDF_PATH) -> mujoco.MjSpec:
     """The robot as an ``MjSpec`` ready for a scene to add the world into ``worldbody``."""
@@ -105,7 +88,7 @@ def robot_spec(urdf_path=URDF_PATH) -> mujoco.MjSpec:
         for geom in spec.body(f"{side}_foot").geoms:
             geom.solref = list(FOOT_SOLREF)
             geom.friction = list(FOOT_FRICTION)
-            geom.condim = 3
+            geom.condim = 4
 
     # Sensor sites: IMU, the four F/T sensors (each between its body and the parent), lidar hub.
     spec.body("imu_link").add_site(name="imu")

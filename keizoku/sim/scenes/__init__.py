@@ -137,6 +137,18 @@ def build_flat(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
     return _finish(ctx, "flat", "a textured floor plane under a sky, nothing else")
 
 
+def build_table(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
+    """Flat floor with the table and its box beside the start, off a long straight path (+x)."""
+    ctx = SceneContext(spec, rng)
+    setup_visual(ctx)
+    add_sky(ctx)
+    add_floor(ctx, 20.0, 20.0)
+    spec.worldbody.add_light(name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                             dir=[0.3, 0.2, -1.0], castshadow=False, diffuse=[0.6, 0.6, 0.6])
+    add_table_with_box(ctx, 0.0 + ctx.jitter(0.05), 1.3 + ctx.jitter(0.05))
+    return _finish(ctx, "table", "a floor with the table and the checkerboard box 1.3 m left of the start")
+
+
 def build_room(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
     ctx = SceneContext(spec, rng)
     setup_visual(ctx)
@@ -199,6 +211,7 @@ def build_drc_indoor(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo
 
 SCENES: dict[str, SceneBuilder] = {
     "flat": build_flat,
+    "table": build_table,
     "room": build_room,
     "step": build_step,
     "door": build_door,
