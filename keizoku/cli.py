@@ -42,6 +42,15 @@ def _non_negative_int(text: str) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    if args.walk_demo:
+        from keizoku.benchmarks.walking import walk_demo
+
+        out = walk_demo(scene=args.scene, seed=args.seed, record=args.record)
+        state = "FELL" if out["fell"] else "walked over the step"
+        rec = f", recording {out['record']}" if out["record"] else ""
+        print(f"scene {out['scene']} seed {out['seed']}: {state} ({100 * out['step_height_m']:.1f} cm step, "
+              f"end {100 * (out['end_error_m'] or 0):.1f} cm from plan, {out['sim_seconds']:.1f} s){rec}")
+        return 1 if out["fell"] else 0
     from keizoku.sim.runs import run_standing
 
     summary = run_standing(scene=args.scene, seed=args.seed, seconds=args.seconds, record=args.record,
@@ -78,6 +87,62 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if not summary.fell else 1
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    import logging
+
+    from keizoku.executive.progress import ProgressLine
+    from keizoku.executive.runner import Runner
+
+    logging.basicConfig(level=logging.WARNING, format="keizoku: %(levelname)s %(name)s: %(message)s")
+    runner = Runner(args.mission, scene=args.scene, seed=args.seed, style=args.style, realtime=args.realtime,
+                    record=args.record, resume=args.resume, sensors=not args.no_sensors,
+                    max_seconds=args.max_seconds)
+    progress = ProgressLine(sys.stdout)
+    try:
+        try:
+            summary = runner.run(progress=progress.update)
+        except KeyboardInterrupt:  # an operator stop: halt the skills safely, then summarise
+            progress.close()
+            print("keizoku: stopping (Ctrl-C again to abort)", file=sys.stderr)
+            runner.request_stop("interrupted from the terminal")
+            summary = runner.run(progress=progress.update)
+    finally:
+        progress.close()
+        runner.close()
+    if args.summary:
+        summary.write(args.summary)
+    print(summary.line() + (f"; recording {args.record}" if args.record else ""))
+    return 0 if summary.success else 1
+
+
+def cmd_trees(args: argparse.Namespace) -> int:
+    from keizoku.executive.loader import describe_missions
+
+    rows = describe_missions()
+    width = max((len(r[0]) for r in rows), default=4)
+    for name, kind, scene, description in rows:
+        print(f"{name:<{width}}  {kind:<6} scene {scene:<10} {description}")
+    return 0
+
+
+def cmd_skills(args: argparse.Namespace) -> int:
+    from keizoku.executive.plugins import registry
+
+    reg = registry()
+    for name in reg.names():
+        skill = reg[name]
+        print(f"{skill.describe()}  <- {reg.sources[name]}")
+        if skill.description:
+            print(f"    {skill.description}")
+        for p in skill.parameters:
+            default = "required" if p.required else repr(p.default)
+            doc = f"  {p.doc}" if p.doc else ""
+            print(f"    {p.name}: {p.type} = {default}{doc}")
+    for error in reg.errors:
+        print(f"not loaded: {error}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="keizoku", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -88,12 +153,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=_positive(float), default=10.0)
     p.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
     p.add_argument("--no-sensors", action="store_true", help="no lidar and camera (physics only)")
+    p.add_argument("--walk-demo", action="store_true",
+                   help="instead of standing, walk through the doorway and over the step under the controller")
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("bench", help="run a benchmark")
     p.add_argument("name")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("run", help="run a mission tree headless and print its summary")
+    p.add_argument("mission", metavar="MISSION", help="a mission name (`keizoku trees`) or a tree file")
+    p.add_argument("--scene", default=None, help="scene (default: the mission's own, else drc_indoor)")
+    p.add_argument("--seed", type=_non_negative_int, default=0)
+    p.add_argument("--style", choices=("during", "stop"), default="during",
+                   help="recognise while moving (during) or stop and recognise (stop)")
+    p.add_argument("--realtime", action="store_true", help="pace to the wall clock (slow parts in a worker)")
+    p.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
+    p.add_argument("--summary", metavar="FILE.json", help="write the summary as JSON")
+    p.add_argument("--resume", metavar="DIR", help="resume the world model from a checkpoint directory")
+    p.add_argument("--max-seconds", type=_positive(float), default=None, metavar="T",
+                   help="stop the mission after T sim seconds (default: the mission's)")
+    p.add_argument("--no-sensors", action="store_true", help="no lidar and camera (faster; nothing uses them yet)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("trees", help="list the mission trees")
+    p.set_defaults(func=cmd_trees)
+
+    p = sub.add_parser("skills", help="list the skills (built-in and plugins) with their parameters")
+    p.set_defaults(func=cmd_skills)
 
     p = sub.add_parser("demo", help="run the main job headless (what `make demo` runs)")
     p.add_argument("--out", default="out")

@@ -249,3 +249,37 @@ def hold_box(sim: SimBackend, wbc: WholeBodyController, settle_s: float = 2.5) -
     wbc.grasp("right")
     ok = step(sim, wbc, 0.5)
     return ok and all(v == "holding" for v in sim.read().hand_state.values())
+
+
+def walk_demo(scene: str = "drc_indoor", seed: int = 0, record: str | None = None) -> dict:
+    """``keizoku sim --walk-demo``: the controller walks to the step and over it, recorded to Rerun.
+
+    In ``drc_indoor`` the door stands between the start and the step: the demo opens it as a
+    set-up step (door skills are the mission's job) and walks through the doorway, up the step and
+    down its far side. The recording shows the simulator's bodies, lidar and camera.
+    """
+    sim, wbc = make_robot(scene, seed, sensors=record is not None)
+    p = sim.scene.params
+    if "step_x" not in p:
+        raise ValueError(f"scene {scene!r} has no step; the walk demo needs one (try drc_indoor or step)")
+    if "door_hinge" in sim.scene.objects:
+        hinge = sim.model.joint(sim.scene.objects["door_hinge"])
+        sim.data.qpos[hinge.qposadr[0]] = math.radians(95.0)
+    recorder = None
+    if record:
+        from keizoku.sim.record import SimRecorder
+        recorder = SimRecorder(record, sim)
+
+    def on_tick() -> None:
+        if recorder is not None:
+            recorder.update(sim.read())
+
+    plan = step_plan(p["step_x"], p["step_depth"], p["step_height"])
+    ok = step(sim, wbc, SETTLE_S, on_tick)
+    result = walk_trial(plan, sim=sim, wbc=wbc, settle_s=0.0, disturbance=lambda _s: on_tick()) if ok else None
+    if recorder is not None:
+        recorder.close()
+    return {"scene": scene, "seed": seed, "fell": result is None or result.fell,
+            "step_height_m": p["step_height"], "end_error_m": None if result is None else result.end_error_m,
+            "max_landing_height_error_m": None if result is None else result.max_landing_height_error_m,
+            "sim_seconds": sim.time, "record": record}

@@ -19,6 +19,7 @@ from keizoku.sim import sensors as S
 from keizoku.sim.backend import SimBackend
 
 POSE_PERIOD = 0.04
+DEPTH_EVERY = 5
 
 
 def _quat_xyzw(wxyz: np.ndarray) -> list[float]:
@@ -30,6 +31,7 @@ class SimRecorder:
         self.sim = sim
         self.rec = Recorder(path, application_id="keizoku_sim")
         self._next_pose = 0.0
+        self._images = 0
         self._bodies = self._log_geometry()
 
     def _log_geometry(self) -> list[int]:
@@ -82,8 +84,10 @@ class SimRecorder:
         for image in frame.camera:
             self.rec.set_time(image.stamp)
             self.rec.log("camera/rgb", rr.Image(image.rgb).compress(jpeg_quality=80))
-            depth = np.nan_to_num(image.depth, nan=0.0)
-            self.rec.log("camera/depth", rr.DepthImage(depth, meter=1.0))
+            self._images += 1
+            if self._images % DEPTH_EVERY == 0:  # depth as uint16 mm at 2 Hz keeps files small
+                depth = np.nan_to_num(image.depth * 1000.0, nan=0.0).astype(np.uint16)
+                self.rec.log("camera/depth", rr.DepthImage(depth, meter=1000.0))
 
     def close(self) -> None:
         self.rec.close()
