@@ -19,9 +19,13 @@ LANDING_TILT = 3.0
 END_ERROR = 0.10
 
 
+STEP_ERROR = 0.03  # m: each landing against the stance foot it stepped from
+
+
 def _check(result, min_landings):
     assert not result.fell, result.fall_reason
     assert len(result.landings) >= min_landings
+    assert result.max_step_error_m <= STEP_ERROR
     assert result.max_landing_height_error_m <= LANDING_Z
     assert result.max_landing_tilt_deg <= LANDING_TILT
     assert result.end_error_m <= END_ERROR, f"walk ended {result.end_error_m:.3f} m from its plan"
@@ -32,7 +36,6 @@ def _check(result, min_landings):
 def test_walks_5m_forward(seed):
     result = walk_trial(towards(5.0), seed=seed)
     _check(result, 25)
-    assert max(l.xy_error_m for l in result.landings) < 0.08
 
 
 @pytest.mark.slow
@@ -63,6 +66,14 @@ def test_stands_60s_under_the_controller(seed):
     assert step(sim, wbc, 60.0)
     assert not sim.fell()
     assert np.linalg.norm(sim.ground_truth().base_position[:2] - start[:2]) < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_turns_180_degrees_in_place(seed):
+    result = walk_trial(towards(0.0, 0.0, math.pi), seed=seed)
+    _check(result, 12)
+    assert abs(result.end_yaw_error_deg) < 3.0
 
 
 @pytest.mark.slow

@@ -25,11 +25,19 @@ SETTLE_S = 2.0
 
 @dataclass
 class Landing:
+    """One foot's landing against its plan (by ground truth).
+
+    ``xy_error_m`` is absolute (it includes the walk's accumulated odometry drift);
+    ``step_error_m`` is the landing relative to the stance foot it stepped from, against the same
+    relative placement in the plan: the step's own accuracy, what a stabiliser's tolerance is for.
+    """
+
     side: str
     xy_error_m: float
     z_error_m: float
     tilt_deg: float
     yaw_error_deg: float
+    step_error_m: float = 0.0
 
 
 @dataclass
@@ -46,6 +54,10 @@ class WalkResult:
     @property
     def max_landing_error_m(self) -> float:
         return max((math.hypot(l.xy_error_m, l.z_error_m) for l in self.landings), default=0.0)
+
+    @property
+    def max_step_error_m(self) -> float:
+        return max((l.step_error_m for l in self.landings), default=0.0)
 
     @property
     def max_landing_height_error_m(self) -> float:
@@ -83,13 +95,18 @@ class GroundTruthScorer:
         p = np.array([x, y, z]) - self.mid_g
         return self.mid_w + np.array([c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]]), yaw + self.dyaw
 
-    def landing(self, f: Footstep) -> Landing:
+    def landing(self, f: Footstep, stance: Footstep | None = None) -> Landing:
         p, R = self.sole(f.side)
         pw, yw = self.to_world(f.x, f.y, f.z, f.yaw)
         yaw = math.atan2(R[1, 0], R[0, 0])
+        step_err = 0.0
+        if stance is not None:
+            ps, _ = self.sole(stance.side)
+            qs, _ = self.to_world(stance.x, stance.y, stance.z, stance.yaw)
+            step_err = float(np.linalg.norm((p[:2] - ps[:2]) - (pw[:2] - qs[:2])))
         return Landing(f.side, float(np.linalg.norm(p[:2] - pw[:2])), float(p[2] - pw[2]),
                        math.degrees(math.acos(min(1.0, R[2, 2]))),
-                       math.degrees((yaw - yw + math.pi) % (2 * math.pi) - math.pi))
+                       math.degrees((yaw - yw + math.pi) % (2 * math.pi) - math.pi), step_err)
 
 
 def make_robot(scene: str = "flat", seed: int = 0, sensors: bool = False,
@@ -130,10 +147,14 @@ def walk_trial(footsteps_fn: Callable[[Footstep, Footstep], Sequence[Footstep]],
     seen = [len(wbc.gait.landed)]
     ticks: list[float] = []
 
+    previous = {"left": left, "right": right}
+
     def on_tick() -> None:
         landed = wbc.gait.landed
         while len(landed) > seen[0]:
-            landings.append(scorer.landing(landed[seen[0]]))
+            f = landed[seen[0]]
+            landings.append(scorer.landing(f, previous["right" if f.side == "left" else "left"]))
+            previous[f.side] = f
             seen[0] += 1
         if disturbance is not None:
             disturbance(sim)
@@ -174,6 +195,7 @@ def bench_walk(distance: float = 10.0, seed: int = 0, scene: str = "flat") -> di
         "real_time_factor": result.real_time_factor,
         "control_tick_us": {"mean": float(ticks.mean()), "p99": float(np.percentile(ticks, 99))},
         "max_landing_error_m": result.max_landing_error_m,
+        "max_step_error_m": result.max_step_error_m,
         "fell": result.fell,
         "end_error_m": result.end_error_m,
         "max_landing_height_error_m": result.max_landing_height_error_m,
@@ -200,10 +222,11 @@ def step_plan(step_x: float, step_depth: float, step_height: float, origin_x: fl
             steps.append(Footstep(side, x, spacing / 2 if side == "left" else -spacing / 2, 0.0, z))
             side = "right" if side == "left" else "left"
 
-        x = 0.0
-        while x + 0.2 <= edge - 0.3 + 1e-9:  # walk up to the toes ~20 cm from the edge
-            x += 0.2
-            put(x, 0.0)
+        # Walk up to the toes ~20 cm from the edge in equal steps of at most 0.2 m.
+        last = edge - 0.33
+        n = max(1, math.ceil(last / 0.2 - 1e-9))
+        for i in range(1, n + 1):
+            put(last * i / n, 0.0)
         for _ in range(2):
             put(edge + 0.17, step_height)  # heels 4.5 cm past the near edge
         for _ in range(2):

@@ -215,16 +215,22 @@ class GaitGenerator:
         t1 = tr.get_part_t_end(t)
         end = np.array(tr.get_next_support(t, 1).footstep_frame(_SIDE[side]))[:3, 3]
         s = (t - t0) / max(t1 - t0, 1e-6)
-        rise = abs(end[2] - start[2]) > 0.02
-        a, b = (0.25, 0.85) if rise else (0.1, 0.9)
+        dz = end[2] - start[2]
+        # Phases (fractions of the swing): (rise end, travel start, travel end, descent start).
+        if dz > 0.02:  # up: clear the edge before moving over it
+            rise, a, b, down = 0.4, 0.3, 0.85, 0.8
+        elif dz < -0.02:  # down: clear the edge, then drop straight onto the lower floor
+            rise, a, b, down = 0.3, 0.15, 0.65, 0.65
+        else:
+            rise, a, b, down = 0.4, 0.1, 0.9, 0.6
         h = _smooth((s - a) / (b - a))
         apex = max(start[2], end[2]) + self.params.step_height
-        if s < 0.4:
-            z = start[2] + (apex - start[2]) * _smooth(s / 0.4)
-        elif s < 0.6:
+        if s < rise:
+            z = start[2] + (apex - start[2]) * _smooth(s / rise)
+        elif s < down:
             z = apex
         else:
-            z = apex + (end[2] - apex) * _smooth((s - 0.6) / 0.4)
+            z = apex + (end[2] - apex) * _smooth((s - down) / (1.0 - down))
         p = start + h * (end - start)
         p[2] = z
         return p

@@ -135,8 +135,9 @@ class StateEstimator:
         wr = 1.0 - wl
         com = wl * coms["left"] + wr * coms["right"]
         vel = wl * vels["left"] + wr * vels["right"]
-        R_base = rot_z(math.atan2(wl * math.sin(yaws["left"]) + wr * math.sin(yaws["right"]),
-                                  wl * math.cos(yaws["left"]) + wr * math.cos(yaws["right"]))) @ R_tilt
+        Rz_base = rot_z(math.atan2(wl * math.sin(yaws["left"]) + wr * math.sin(yaws["right"]),
+                                   wl * math.cos(yaws["left"]) + wr * math.cos(yaws["right"])))
+        R_base = Rz_base @ R_tilt
         zmp = (wl * zmps["left"] + wr * zmps["right"]) if total > CONTACT_FORCE else com[:2].copy()
         a = dt / (dt + 1.0 / (2 * math.pi * self.cutoff))
         self._vel = vel if self._vel is None else (1 - a) * self._vel + a * vel
@@ -147,15 +148,17 @@ class StateEstimator:
         # support (feet rolling on an edge, ankle and contact compliance), seen by the IMU as tilt
         # relative to the commanded model's pelvis tilt, acting on the CoM's lever about the feet.
         r = com - (wl * T_left_plan[:3, 3] + wr * T_right_plan[:3, 3])
+        # Both tilts have their yaw removed, so their difference is about the robot's heading
+        # axes: turn it into the gait frame, where the lever r lives.
         R_err = R_tilt @ tilt_only(R_model_base).T
-        theta = (0.5 * (R_err[2, 1] - R_err[1, 2]), 0.5 * (R_err[0, 2] - R_err[2, 0]), 0.0)
+        theta = Rz_base @ np.array((0.5 * (R_err[2, 1] - R_err[1, 2]), 0.5 * (R_err[0, 2] - R_err[2, 0]), 0.0))
         w_world = R_base @ gyro
         e_pos = cross3(theta, r)
         e_vel = cross3((w_world[0], w_world[1], 0.0), r)
         self._evel = e_vel if self._evel is None else (1 - a) * self._evel + a * e_vel
         dcm_error = e_pos[:2] + self._evel[:2] / self.omega
         return MeasuredState(com, self._vel.copy(), dcm, zmp, forces, contact, R_base, tilt,
-                             dcm_error, np.array(theta[:2]))
+                             dcm_error, theta[:2].copy())
 
 
 def tilt_quaternion(q_xyzw) -> tuple[float, float, float, float]:

@@ -274,18 +274,10 @@ class WholeBodyController:
                 self.gaze_task.targetAxis_world = d / n
         self.robot.update_kinematics()
         self.solver.solve(True)
-        # Keep the model's stance foot flat at its planned height so the floating base cannot
-        # drift (PlaCo's ensure_on_floor, but at the footstep's z): x, y, yaw stay the IK's own.
-        if g.support != "both":
-            sole = f"{g.support}_foot"
-            T = np.array(self.robot.get_T_world_frame(sole))
-            yaw = math.atan2(T[1, 0], T[0, 0])
-            c, s = math.cos(yaw), math.sin(yaw)
-            T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-            T[2, 3] = (g.T_left if g.support == "left" else g.T_right)[2, 3]
-            self.robot.set_T_world_frame(sole, T)
-            self.robot.update_kinematics()
-
+        # No re-anchoring of the model on its stance foot (PlaCo's ensure_on_floor): with the feet
+        # tasks weighted 100x the rest the model does not drift, and re-anchoring it each tick on
+        # the IK's own (slightly off) stance-foot yaw fed back into the next solve and grew into a
+        # tick-to-tick yaw oscillation that felled the robot in long turns.
         q_ref = self.robot.state.q[self._qidx].copy()
         if self.state is not ControlState.STARTING:
             st = self.stabilizer.update(self.gait.zmp_reference(), dcm_error, {"left": g.T_left, "right": g.T_right},
