@@ -93,7 +93,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from keizoku.executive.progress import ProgressLine
     from keizoku.executive.runner import Runner
 
-    logging.basicConfig(level=logging.WARNING, format="keizoku: %(levelname)s %(name)s: %(message)s")
+    # Records flow at INFO (the recording keeps them); the terminal shows warnings, or INFO with -v.
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(logging.INFO if args.verbose else logging.WARNING)
+    handler.setFormatter(logging.Formatter("keizoku: %(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(handler)
+    logging.getLogger("keizoku").setLevel(logging.INFO)
     runner = Runner(args.mission, scene=args.scene, seed=args.seed, style=args.style, realtime=args.realtime,
                     record=args.record, resume=args.resume, sensors=not args.no_sensors,
                     max_seconds=args.max_seconds)
@@ -109,6 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
         runner.close()
+        logging.getLogger().removeHandler(handler)
     if args.summary:
         summary.write(args.summary)
     print(summary.line() + (f"; recording {args.record}" if args.record else ""))
@@ -175,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-seconds", type=_positive(float), default=None, metavar="T",
                    help="stop the mission after T sim seconds (default: the mission's)")
     p.add_argument("--no-sensors", action="store_true", help="no lidar and camera (faster; nothing uses them yet)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log task transitions to stderr")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("trees", help="list the mission trees")
