@@ -74,18 +74,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from keizoku.sim.runs import run_standing
+    """The best thing that exists until the main mission (door -> carry -> valve) does.
 
+    Runs the ``walk_to_goal`` mission through the executive (controller, skills, tree), headless,
+    with a Rerun recording and the summary JSON.
+    """
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    record = out / "demo.rrd"
-    print("keizoku demo: the robot standing in drc_indoor for 10 s (the mission is not built yet)")
-    summary = run_standing(scene="drc_indoor", seed=0, seconds=10.0, record=str(record))
-    print(summary.line())
-    (out / "demo_summary.json").write_text(json.dumps(summary.as_dict(), indent=2))
-    print(f"outputs: recording {record} (open with `rerun {record}`), summary {out / 'demo_summary.json'}")
-    return 0 if not summary.fell else 1
-
+    record, summary_path = out / "demo.rrd", out / "demo_summary.json"
+    print("keizoku demo: mission walk_to_goal (the door->carry->valve mission is not built yet)")
+    run_args = build_parser().parse_args(["run", "walk_to_goal", "--record", str(record),
+                                          "--summary", str(summary_path)])
+    rc = cmd_run(run_args)
+    print(f"outputs: recording {record} (open with `rerun {record}`), summary {summary_path}")
+    return rc
 
 def cmd_run(args: argparse.Namespace) -> int:
     import logging
