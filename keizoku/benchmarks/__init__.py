@@ -11,6 +11,7 @@ from typing import Callable
 BENCHMARKS: dict[str, str] = {
     "sim": "keizoku.benchmarks.sim:bench_sim",
     "walk": "keizoku.benchmarks.walking:bench_walk",
+    "localize": "keizoku.benchmarks.localize:bench_localize",
     "executive": "keizoku.benchmarks.executive:bench_executive",
 }
 
