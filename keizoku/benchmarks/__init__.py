@@ -12,6 +12,7 @@ BENCHMARKS: dict[str, str] = {
     "sim": "keizoku.benchmarks.sim:bench_sim",
     "walk": "keizoku.benchmarks.walking:bench_walk",
     "localize": "keizoku.benchmarks.localize:bench_localize",
+    "world": "keizoku.benchmarks.world:bench_world",
     "executive": "keizoku.benchmarks.executive:bench_executive",
 }
 

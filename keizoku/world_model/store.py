@@ -50,7 +50,13 @@ class Entry:
 
 
 def freeze(value: Any) -> Any:
-    """Make numpy arrays inside ``value`` read-only (in place, shallowly through dataclasses)."""
+    """Make numpy arrays inside ``value`` read-only (in place, shallowly through dataclasses).
+
+    Types whose class sets ``_world_frozen = True`` (``keizoku.world_model.types``) freeze their
+    own arrays on construction and are passed through: this runs on every write, at control rate.
+    """
+    if getattr(type(value), "_world_frozen", False):
+        return value
     if isinstance(value, np.ndarray):
         value.setflags(write=False)
     elif is_dataclass(value) and not isinstance(value, type):

@@ -2,7 +2,7 @@
 
 Every value written to the ``WorldModel`` must be immutable so a ``Snapshot`` can be held across
 ticks and threads; these dataclasses are frozen and their ``__post_init__`` converts array fields to
-owned, read-only float arrays (``store.freeze`` does the same again on write, harmlessly). They are
+owned, read-only float arrays (so ``store.freeze`` passes them through: ``_world_frozen``). They are
 plain module-level classes of numpy arrays, floats, ints and strings, so they pickle (checkpoints).
 
 Conventions (SI, REP-103): poses are 6-vectors ``(x, y, z, roll, pitch, yaw)`` with
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -79,6 +79,8 @@ def matrix_to_pose6(T: np.ndarray) -> np.ndarray:
 class JointState:
     """Encoder and torque readings, per joint in ``names`` order (world key ``joint_state``)."""
 
+    _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
+
     stamp: float
     names: tuple[str, ...]
     q: np.ndarray  # (n,) rad
@@ -95,6 +97,8 @@ class JointState:
 @dataclass(frozen=True)
 class ThermalState:
     """Estimated temperature and the online torque limit (Eq. 3.14) per joint (``joint_temperature``)."""
+
+    _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
 
     stamp: float
     names: tuple[str, ...]
@@ -124,6 +128,8 @@ class PoseEstimate:
         source: what produced it (pf, pf_slam, gait, vo, ground_truth in tests, ...).
         stamp: time it describes [s].
     """
+
+    _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
 
     mean: np.ndarray
     cov: np.ndarray
@@ -159,6 +165,8 @@ class Target:
         detections: how many detections were fused into it.
     """
 
+    _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
+
     id: str
     type: str
     pose: np.ndarray
@@ -191,6 +199,8 @@ class Plane:
         rms: RMS distance of the inliers from the plane [m].
         stamp: time of the cloud it was detected on [s].
     """
+
+    _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
 
     normal: np.ndarray
     offset: float
@@ -253,6 +263,8 @@ class CarriedObject:
         T_frame_object: (4, 4) pose of the box centre in ``frame``.
         stamp: when the grasp was made [s].
     """
+
+    _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
 
     name: str
     size: np.ndarray
