@@ -115,7 +115,7 @@ class FakeThermal(Estimator):
 
 def test_precondition_refuses_with_reason_and_nothing_moves(tmp_path):
     backend = flat()
-    runner = Runner(walk_tree(tmp_path, 1.0), backend=backend)
+    runner = Runner(walk_tree(tmp_path, 1.0), backend=backend, default_estimators=False)
     est = FakeThermal(backend.joint_names, hot_c=97.0)
     runner.add_estimator(est)
     summary = runner.run()
@@ -255,7 +255,7 @@ def test_cli_run_writes_summary_and_recording(tmp_path, capsys):
     assert SUMMARY_KEYS <= set(summary)
     assert summary["per_task_durations"] == pytest.approx({"wait": 0.3, "glance": 0.3}, abs=0.11)
     assert summary["stop_time_s"] == pytest.approx(summary["total_time_s"], abs=0.01)  # nothing moved on
-    assert summary["max_joint_temperature_c"] is None
+    assert 20.0 < summary["max_joint_temperature_c"] < 60.0  # the default thermal estimator ran
     assert set(summary["localization_error"]) == {"xy_m", "yaw_deg"}
     assert rrd.stat().st_size > 10_000
 

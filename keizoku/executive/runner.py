@@ -124,17 +124,23 @@ class Runner:
         sensors: with no ``backend``: simulate the lidar and the cameras.
         max_seconds: stop the mission after this many sim seconds (default: the mission's).
         skills: the skill registry (default: discovered from entry points and KEIZOKU_SKILL_PATH).
+        default_estimators: add the world model's estimators: always the joint-temperature
+            estimator; and, when the runner builds a simulator with its sensors on, localization
+            (particle filter + visual odometry + virtual-scan SLAM) and the accumulated map, in
+            that order (the map places scans with the pose localization just wrote).
     """
 
     def __init__(self, mission: str | Path | Mission, scene: str | None = None, seed: int = 0,
                  style: str | Style = "during", realtime: bool = False, record: str | Path | None = None,
                  resume: str | Path | None = None, backend: RobotIO | None = None, *, sensors: bool = True,
-                 max_seconds: float | None = None, skills: SkillRegistry | None = None):
+                 max_seconds: float | None = None, skills: SkillRegistry | None = None,
+                 default_estimators: bool = True):
         self.skills = skills if skills is not None else registry()
         self.mission = mission if isinstance(mission, Mission) else load_mission(mission, self.skills)
         self.style = Style(style)
         self.seed = int(seed)
         self._checkpoint = load_checkpoint(resume) if resume else None  # fail before building a simulator
+        built_backend = backend is None
         if backend is None:
             from keizoku.sim.backend import SimBackend
 
@@ -174,6 +180,8 @@ class Runner:
         self._estimator_states: dict[str, Any] = {}
         if self._checkpoint is not None:
             self._restore(self._checkpoint)
+        if default_estimators:
+            self._add_default_estimators(with_sensors=built_backend and sensors)
         self.worker = Worker() if self.realtime else None
         self.pacer = Pacer() if self.realtime else None
         self._wall0 = time.perf_counter()
@@ -187,6 +195,16 @@ class Runner:
                  self.seed, self.style.value, ", real time" if self.realtime else "")
 
     # --- composition ---------------------------------------------------------------------------
+    def _add_default_estimators(self, with_sensors: bool) -> None:
+        from keizoku.world_model.estimators import MapBuilder, ThermalEstimatorNode
+
+        self.add_estimator(ThermalEstimatorNode())
+        if with_sensors:
+            from keizoku.world_model.localization.node import LocalizationConfig, LocalizationNode
+
+            self.add_estimator(LocalizationNode(config=LocalizationConfig(seed=self.seed)))
+            self.add_estimator(MapBuilder())
+
     def add_estimator(self, estimator: Estimator) -> None:
         """Run ``estimator`` every ``estimator.period`` s of sim time, after those added before it."""
         rate = self.clock.add(f"estimator:{estimator.name}", estimator.period)
