@@ -6,6 +6,8 @@ built. Scenes:
 
 ``flat``
     a textured floor under a sky.
+``table``
+    the floor with the table and the checkerboard box 1.3 m left of the start (carrying trials).
 ``room``
     a 10 x 8 m room (x -2..8, y -4..4), textured walls and a 3 m ceiling.
 ``step``
@@ -127,24 +129,24 @@ def _room(ctx: SceneContext, x0: float, x1: float, y0: float = -4.0, y1: float =
     add_lights(ctx, room_lights(x0, x1, y0, y1, height, nlights))
 
 
-def build_flat(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
+def _open_floor(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneContext:
+    """A 40 x 40 m textured floor under a sky and a sun."""
     ctx = SceneContext(spec, rng)
     setup_visual(ctx)
     add_sky(ctx)
     add_floor(ctx, 20.0, 20.0)
     spec.worldbody.add_light(name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
                              dir=[0.3, 0.2, -1.0], castshadow=False, diffuse=[0.6, 0.6, 0.6])
-    return _finish(ctx, "flat", "a textured floor plane under a sky, nothing else")
+    return ctx
+
+
+def build_flat(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
+    return _finish(_open_floor(spec, rng), "flat", "a textured floor plane under a sky, nothing else")
 
 
 def build_table(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
     """Flat floor with the table and its box beside the start, off a long straight path (+x)."""
-    ctx = SceneContext(spec, rng)
-    setup_visual(ctx)
-    add_sky(ctx)
-    add_floor(ctx, 20.0, 20.0)
-    spec.worldbody.add_light(name="sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                             dir=[0.3, 0.2, -1.0], castshadow=False, diffuse=[0.6, 0.6, 0.6])
+    ctx = _open_floor(spec, rng)
     add_table_with_box(ctx, 0.0 + ctx.jitter(0.05), 1.3 + ctx.jitter(0.05))
     return _finish(ctx, "table", "a floor with the table and the checkerboard box 1.3 m left of the start")
 
