@@ -82,7 +82,6 @@ def test_walk_propagation_reduces_to_eqs_4_7_4_8_without_rotation():
 
 
 def test_walk_jacobians_match_finite_differences():
-    model = WalkModel()
     x = np.array([0.3, 0.2, 1.0, 0.05, -0.1, 1.2])
     v = np.array([0.3, -0.1, 0.02, 0.05, -0.03, 0.4])
     dt = 0.1

@@ -239,7 +239,6 @@ def bench_world(minutes: float = 10.0, seed: int = 0) -> dict:
     rss0 = _rss_mb()
     rev_times, scan_gen = [], 0.0
     acc_time, acc_scans, last_scans = 0.0, 0, 0
-    heights = []
     keep_rev: list[tuple[float, np.ndarray, np.ndarray, LidarScan]] = []
     for k in range(n_scans):
         g0 = _clock()

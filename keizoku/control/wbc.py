@@ -158,7 +158,6 @@ class WholeBodyController:
         self._prev_base = np.array(self.robot.get_T_world_fbase())
         self._hand_close = {"left": False, "right": False}
         self.status: ControlStatus | None = None
-        self.landing_log: list[tuple[Footstep, np.ndarray]] = []
 
     # --- skill API -----------------------------------------------------------------------------
     def walk(self, footsteps: Sequence[Footstep]) -> None:

@@ -100,8 +100,6 @@ class SimBackend(RobotIO):
         self._lower = np.array([j.lower for j in JOINTS])
         self._upper = np.array([j.upper for j in JOINTS])
         self._hw_limit = np.array([DRIVES[j.drive].torque_limit_nm for j in JOINTS])
-        self._kp = m.actuator_gainprm[self._act, 0].copy()
-        self._bias = m.actuator_biasprm[self._act, :3].copy()
         adr = {m.sensor(i).name: int(m.sensor_adr[i]) for i in range(m.nsensor)}
         self._gyro_adr = np.arange(adr["imu_gyro"], adr["imu_gyro"] + 3)
         self._accel_adr = np.arange(adr["imu_accel"], adr["imu_accel"] + 3)
@@ -116,7 +114,6 @@ class SimBackend(RobotIO):
 
         self._place_robot(*self.scene.robot_start)
         q0 = stand_posture()
-        self._command = JointCommand(q_ref=q0.copy())
         self._ctrl = q0.copy()
         d.ctrl[self._act] = q0
         self._hand_closed = {h: False for h in HANDS}
@@ -175,7 +172,6 @@ class SimBackend(RobotIO):
         except CommandRejected:
             self.commands_rejected += 1
             raise
-        self._command = command
         self._ctrl = np.clip(np.asarray(command.q_ref, dtype=float), self._lower, self._upper)
         limit = self._hw_limit if command.torque_limit is None else np.minimum(command.torque_limit, self._hw_limit)
         self.model.actuator_forcerange[self._act, 0] = -limit

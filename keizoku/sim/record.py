@@ -7,8 +7,6 @@ simulator's own view (ground truth), not an estimate; ``keizoku run`` records th
 
 from __future__ import annotations
 
-import math
-
 import mujoco
 import numpy as np
 import rerun as rr

@@ -24,7 +24,6 @@ from __future__ import annotations
 import math
 
 import mujoco
-import numpy as np
 
 from keizoku.robot.description import DRIVES, JOINTS, SERVO_GAINS, URDF_PATH, stand_posture  # noqa: F401
 

@@ -60,7 +60,6 @@ from .parts import (
     add_step,
     add_table_with_box,
     add_valve,
-    add_wall,
     room_lights,
     setup_visual,
     valve_turns,
