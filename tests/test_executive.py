@@ -477,14 +477,10 @@ def test_cli_refuses_a_bad_tree_in_one_line(tmp_path, capsys):
     assert err.count("\n") == 0 and "node 'up'" in err and "unknown skill 'fly'" in err
 
 
-def test_cli_resume_without_checkpoints_is_one_line(capsys):
-    import importlib.util
-
-    if importlib.util.find_spec("keizoku.world_model.checkpoint") is not None:
-        pytest.skip("checkpoints exist now")
-    assert main(["run", "walk_to_goal", "--resume", "/tmp/nowhere"]) == 2
+def test_cli_resume_without_checkpoints_is_one_line(capsys, tmp_path):
+    assert main(["run", "walk_to_goal", "--resume", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "checkpoints are not implemented yet" in err
+    assert err.count("\n") == 0 and "no checkpoint in" in err
 
 
 def test_bench_executive_shape():

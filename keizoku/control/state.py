@@ -20,14 +20,6 @@ GRAVITY = 9.81
 CONTACT_FORCE = 50.0  # N: below this a foot is not bearing weight
 
 
-def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 def cross3(a, b) -> np.ndarray:
     """3-vector cross product (np.cross costs ~10 us on small vectors; this works on floats)."""
     a0, a1, a2 = (float(x) for x in a)

@@ -53,7 +53,7 @@ _NAME = re.compile(r"^ckpt-(\d{8})\.kzk$")
 _MAX_HEADER = 1 << 16
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(ValueError):  # a bad --resume argument: the CLI reports it in one line
     """No usable checkpoint (or one cannot be written); ``str()`` is one line."""
 
 
