@@ -151,6 +151,38 @@ def cmd_skills(args: argparse.Namespace) -> int:
     return 0
 
 
+# Commands that live beside their subsystem: (name, module, help). Each module defines
+# ``add_arguments(parser)`` and ``run(args) -> int`` and imports its heavy dependencies lazily, so
+# building the parser stays cheap and a subsystem owns its own flags.
+PLUGGED_COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("identify", "keizoku.benchmarks.identify", "identify model parameters in sim (thermal, velocity-error)"),
+    ("eval", "keizoku.benchmarks.evaluation", "run batches of trials over seeds in parallel workers"),
+    ("report", "keizoku.benchmarks.report", "turn benchmark and eval results into one HTML/markdown report"),
+    ("robot", "keizoku.executive.link.robot_command", "run a mission and serve the operator link"),
+    ("operator", "keizoku.executive.link.operator_command", "the operator's console over the link"),
+)
+
+
+def _add_plugged(sub, name: str, module: str, help_text: str) -> None:
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        reason = f"keizoku {name} is not built yet ({exc})"
+        p = sub.add_parser(name, help=f"{help_text} [not built yet]")
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+
+        def missing(args: argparse.Namespace, reason: str = reason) -> int:
+            raise CliError(reason)
+
+        p.set_defaults(func=missing)
+        return
+    p = sub.add_parser(name, help=help_text, description=(mod.__doc__ or help_text).strip().splitlines()[0])
+    mod.add_arguments(p)
+    p.set_defaults(func=mod.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="keizoku", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -195,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="run the main job headless (what `make demo` runs)")
     p.add_argument("--out", default="out")
     p.set_defaults(func=cmd_demo)
+
+    for name, module, help_text in PLUGGED_COMMANDS:
+        _add_plugged(sub, name, module, help_text)
     return parser
 
 
@@ -203,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (CliError, ValueError, FileNotFoundError) as exc:
+    except (CliError, ValueError, FileNotFoundError, NotImplementedError) as exc:
         if os.environ.get("KEIZOKU_DEBUG"):
             raise
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

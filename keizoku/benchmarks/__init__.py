@@ -14,6 +14,9 @@ BENCHMARKS: dict[str, str] = {
     "localize": "keizoku.benchmarks.localize:bench_localize",
     "world": "keizoku.benchmarks.world:bench_world",
     "executive": "keizoku.benchmarks.executive:bench_executive",
+    "thermal": "keizoku.benchmarks.thermal:bench_thermal",
+    "link": "keizoku.benchmarks.link:bench_link",
+    "all": "keizoku.benchmarks.suite:bench_all",
 }
 
 
@@ -21,5 +24,8 @@ def run_benchmark(name: str, **kwargs) -> dict:
     module, func = BENCHMARKS[name].split(":")
     import importlib
 
-    fn: Callable[..., dict] = getattr(importlib.import_module(module), func)
+    try:
+        fn: Callable[..., dict] = getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError) as exc:
+        raise NotImplementedError(f"benchmark {name!r} is not built yet ({exc})") from None
     return fn(**kwargs)
