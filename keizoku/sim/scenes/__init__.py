@@ -19,7 +19,8 @@ built. Scenes:
 ``drc_indoor`` (default)
     the main mission in order along +x: start area, the door wall at x = 2, then a 10 x 8 m room
     with the table and box (left of the path, x = 4.5), the step across the path (x = 7), the
-    valve on the far wall (x = 12) and obstacles off the path (|y| >= 1.5 or beside the table).
+    ``place_table`` (right of the path, x = 9.4, y = -1.35) where the box goes, the valve on the
+    far wall (x = 12) and obstacles off the path (|y| >= 1.5 or beside the tables).
 
 Conventions (see ``parts`` for details): z up; the robot starts at the origin facing +x;
 world geoms ``contype=1, conaffinity=3``; grasp sites: origin on the object's surface where the
@@ -58,6 +59,7 @@ from .parts import (
     add_room,
     add_sky,
     add_step,
+    add_table,
     add_table_with_box,
     add_valve,
     room_lights,
@@ -204,10 +206,14 @@ def build_drc_indoor(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo
     add_valve(ctx, x1, ctx.jitter(0.1))
     add_obstacles(ctx, [(-1.5, 2.6), (-1.2, -2.8), (3.4, -2.2), (6.0, 2.6), (8.8, -2.4),
                         (9.8, 2.2)])
+    # Drawn last so that every earlier draw (and so the rest of the scene) is as before it existed.
+    add_table(ctx, "place_table", 9.4 + ctx.jitter(0.1), -1.35 + ctx.jitter(0.1),
+              yaw=math.radians(ctx.jitter(5.0)))
     return _finish(ctx, "drc_indoor",
                    "the main mission along +x: a latched door at x = 2, a table with the "
-                   "checkerboard box left of the path, a step across the path, a valve on the "
-                   "far wall, obstacles off the path; a 10 x 8 m room behind the door")
+                   "checkerboard box left of the path, a step across the path, a second table "
+                   "right of the path beyond the step to put the box on, a valve on the far "
+                   "wall, obstacles off the path; a 10 x 8 m room behind the door")
 
 
 SCENES: dict[str, SceneBuilder] = {

@@ -560,10 +560,35 @@ def box_cube_image(rng: np.random.Generator, board: Checkerboard = BOX_CHECKERBO
     return img
 
 
+def add_table(ctx: SceneContext, name: str, x: float, y: float, yaw: float = 0.0,
+              top: tuple[float, float] = (0.80, 0.60)) -> float:
+    """A four-legged table (top ``top`` metres, 0.72-0.78 m high from the rng); returns its height.
+
+    Geoms ``name`` (the top) and ``name_leg_k``; params ``name_x``, ``name_y``, ``name_yaw``,
+    ``name_height``.
+    """
+    wb = ctx.spec.worldbody
+    h = ctx.uniform(0.72, 0.78)
+    tt = 0.04
+    q = quat_yaw(yaw)
+    _box(wb, name, (top[0] / 2, top[1] / 2, tt / 2), (x, y, h - tt / 2), quat=q,
+         material=ctx.materials.box_faces("wood", top[0], top[1], tile_m=1.0),
+         friction=[0.9, 0.005, 0.0001])
+    leg = 0.025
+    for k, (sx, sy) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
+        lx, ly = rot2(yaw, sx * (top[0] / 2 - 0.05), sy * (top[1] / 2 - 0.05))
+        _box(wb, f"{name}_leg_{k}", (leg, leg, (h - tt) / 2), (x + lx, y + ly, (h - tt) / 2),
+             quat=q, material=ctx.materials.cube("wood"))
+    ctx.objects[name] = name
+    ctx.params.update({f"{name}_x": float(x), f"{name}_y": float(y), f"{name}_yaw": float(yaw),
+                       f"{name}_height": h})
+    return h
+
+
 def add_table_with_box(ctx: SceneContext, x: float, y: float, yaw: float = 0.0,
                        top: tuple[float, float] = (0.80, 0.60), box_yaw: float = 0.0,
                        box_offset: tuple[float, float] = (0.0, 0.0)) -> str:
-    """A table (top ``top`` metres, 0.72-0.78 m high from the rng) with the checkerboard box on it.
+    """A table (``add_table``, named ``table``) with the checkerboard box on it.
 
     The box body ``box`` (free joint, ``BOX_SIZE``, ``BOX_MASS``) stands at the table centre
     plus ``box_offset`` (table frame), turned by ``box_yaw`` relative to the table; its board
@@ -572,17 +597,7 @@ def add_table_with_box(ctx: SceneContext, x: float, y: float, yaw: float = 0.0,
     fingers along +y (away from a robot facing the front board): a two-hand squeeze.
     """
     wb = ctx.spec.worldbody
-    h = ctx.uniform(0.72, 0.78)
-    tt = 0.04
-    q = quat_yaw(yaw)
-    _box(wb, "table", (top[0] / 2, top[1] / 2, tt / 2), (x, y, h - tt / 2), quat=q,
-         material=ctx.materials.box_faces("wood", top[0], top[1], tile_m=1.0),
-         friction=[0.9, 0.005, 0.0001])
-    leg = 0.025
-    for k, (sx, sy) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
-        lx, ly = rot2(yaw, sx * (top[0] / 2 - 0.05), sy * (top[1] / 2 - 0.05))
-        _box(wb, f"table_leg_{k}", (leg, leg, (h - tt) / 2), (x + lx, y + ly, (h - tt) / 2),
-             quat=q, material=ctx.materials.cube("wood"))
+    h = add_table(ctx, "table", x, y, yaw, top)
 
     hx, hy, hz = (s / 2 for s in BOX_SIZE)
     ox, oy = rot2(yaw, *box_offset)
@@ -602,11 +617,9 @@ def add_table_with_box(ctx: SceneContext, x: float, y: float, yaw: float = 0.0,
         sites.append(name)
     ctx.graspables["box"] = sites
     ctx.checkerboard = BOX_CHECKERBOARD
-    ctx.objects.update({"table": "table", "box": "box", "box_geom": "box_geom",
-                        "box_joint": "box_free"})
+    ctx.objects.update({"box": "box", "box_geom": "box_geom", "box_joint": "box_free"})
     b = BOX_CHECKERBOARD
     ctx.params.update({
-        "table_x": float(x), "table_y": float(y), "table_yaw": float(yaw), "table_height": h,
         "box_x": float(x + ox), "box_y": float(y + oy), "box_yaw": float(byaw),
         "box_mass": BOX_MASS, "box_size_x": BOX_SIZE[0], "box_size_y": BOX_SIZE[1],
         "box_size_z": BOX_SIZE[2], "board_inner_cols": float(b.inner_cols),
