@@ -28,7 +28,9 @@ from __future__ import annotations
 import abc
 import functools
 import math
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -255,30 +257,26 @@ TABLE_4_1_VO = VelocityError(bias=(0.0, -0.002, 0.0, 0.0, 0.0, -0.002),
                              sigma=(0.05, 0.1, 0.030, 0.3, 0.3, 0.06))
 
 
-def identify_velocity_error(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity: np.ndarray,
-                            window: float = 1.0, step: float = 0.025, widen: float = 1.5) -> VelocityError:
-    """Fit a velocity-error model the way Sec. 4.3 did against a checkerboard, here against ground
-    truth (identification only: the estimator never sees it).
+def velocity_error_windows(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity: np.ndarray,
+                           window: float = 1.0) -> np.ndarray:
+    """Local velocity errors ``(n, 6)`` over consecutive windows of ``window`` seconds.
 
-    The local velocity error is measured over windows of ``window`` seconds (the mean commanded
-    velocity against the true displacement, both in the window-start base frame); its bias is the
-    mean and its spread the standard deviation. As the filter adds an independent error every
-    ``step`` seconds (Eq. 4.8), the spread is converted to that white-noise equivalent
-    (``sigma_step = sigma_window sqrt(window / step)``: same drift variance over a window), then
-    widened by ``widen``, as the thesis set its sigmas deliberately wider than the fits.
+    For each window the true displacement (position and rotation vector, in the window-start base
+    frame, divided by the window's length) minus the mean commanded velocity: one sample of the
+    error ``xdot - xdot~`` of Eq. 4.9.
 
     Args:
-        stamps: (T,) times [s], uniformly spaced.
+        stamps: (T,) times [s], uniformly spaced and contiguous (no gaps).
         true_T: (T, 4, 4) true base poses.
         cmd_velocity: (T, 6) commanded local velocities.
         window: averaging window [s].
-        step: the filter's propagation step [s].
-        widen: factor on the fitted sigmas.
 
     Returns:
-        The fitted ``VelocityError``.
+        (n, 6) errors (x y z [m/s], roll pitch yaw [rad/s]); empty if the data is shorter than a window.
     """
     stamps = np.asarray(stamps, dtype=float)
+    if len(stamps) < 2:
+        return np.zeros((0, 6))
     dt = float(np.median(np.diff(stamps)))
     k = max(1, int(round(window / dt)))
     errs = []
@@ -292,9 +290,48 @@ def identify_velocity_error(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity
         v = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
         rot = v / 2 if th < 1e-9 else v * th / (2 * math.sin(th))
         errs.append(np.concatenate([dp, rot / W]) - np.mean(cmd_velocity[i:i + k], axis=0))
-    e = np.array(errs)
+    return np.array(errs).reshape(-1, 6)
+
+
+def fit_velocity_error(errors: np.ndarray, window: float = 1.0, step: float = 0.025,
+                       widen: float = 1.5) -> VelocityError:
+    """Bias and white-noise sigma of Eq. 4.9 from window errors (``velocity_error_windows``).
+
+    The bias is the mean error. As the filter adds an independent error every ``step`` seconds
+    (Eq. 4.8), the windows' spread is converted to that white-noise equivalent
+    (``sigma_step = sigma_window sqrt(window / step)``: the same drift variance over a window),
+    then widened by ``widen``, as the thesis set its sigmas deliberately wider than the fits.
+
+    Raises:
+        ValueError: fewer than two windows.
+    """
+    e = np.asarray(errors, dtype=float).reshape(-1, 6)
+    if len(e) < 2:
+        raise ValueError(f"need at least two {window:g} s windows of walking to fit a velocity error, got {len(e)}")
     sig = e.std(axis=0) * math.sqrt(window / step) * widen
     return VelocityError(bias=tuple(float(b) for b in e.mean(axis=0)), sigma=tuple(float(s) for s in sig))
+
+
+def identify_velocity_error(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity: np.ndarray,
+                            window: float = 1.0, step: float = 0.025, widen: float = 1.5) -> VelocityError:
+    """Fit a velocity-error model the way Sec. 4.3 did against a checkerboard, here against ground
+    truth (identification only: the estimator never sees it).
+
+    ``velocity_error_windows`` then ``fit_velocity_error`` on one contiguous record (the
+    identification tool, ``keizoku identify velocity-error``, pools the windows of several walks).
+
+    Args:
+        stamps: (T,) times [s], uniformly spaced.
+        true_T: (T, 4, 4) true base poses.
+        cmd_velocity: (T, 6) commanded local velocities.
+        window: averaging window [s].
+        step: the filter's propagation step [s].
+        widen: factor on the fitted sigmas.
+
+    Returns:
+        The fitted ``VelocityError``.
+    """
+    return fit_velocity_error(velocity_error_windows(stamps, true_T, cmd_velocity, window), window, step, widen)
 
 
 # Identified in this simulator (``identify_velocity_error`` on a 107 s, 10 m rectangle walk in the
@@ -305,6 +342,98 @@ def identify_velocity_error(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity
 # The small forward bias (real JAXON's was 0.006 m/s) is kept.
 SIM_GAIT = VelocityError(bias=(0.0016, -0.0001, 0.0, 0.0, 0.0, 0.0),
                          sigma=(0.074, 0.091, 0.011, 0.065, 0.034, 0.024))
+
+
+# --- the identified parameter file ------------------------------------------------------------
+
+VELOCITY_ERROR_PATH = Path(__file__).resolve().parents[2] / "robot" / "velocity_error.yaml"
+VELOCITY_ERROR_SCHEMA = "keizoku.velocity_error/1"
+_HEADER = """\
+# Velocity-error model of the walking gait (thesis Eqs. 4.7-4.9, Table 4.1's form), read by
+# keizoku.world_model.localization.LocalizationNode (LocalizationConfig.walk_error).
+# Written by `keizoku identify velocity-error` (keizoku/benchmarks/localize.py) from walks in sim
+# scored against ground truth (identification only: the estimator never reads ground truth).
+# The local velocity is N(gait target + bias, diag(sigma^2)) per 25 ms filter step;
+# x y z in m/s, roll pitch yaw in rad/s. Edit freely; comments are not kept on a rewrite.
+"""
+
+
+def load_velocity_error(path: str | os.PathLike[str] | None = None, mode: str = "walk",
+                        default: VelocityError | None = None) -> VelocityError:
+    """A mode's velocity error from the parameter file (``keizoku/robot/velocity_error.yaml``).
+
+    Args:
+        path: the YAML file (None: the robot's file; if that does not exist, ``default``).
+        mode: the locomotion mode's section.
+        default: returned when the robot's own file is missing (None: ``SIM_GAIT``).
+
+    Raises:
+        ValueError: a file that exists but is malformed (one line naming the file and the problem).
+    """
+    import yaml
+
+    own = path is None
+    p = Path(VELOCITY_ERROR_PATH if own else path)
+    if not p.exists():
+        if own:
+            return default if default is not None else SIM_GAIT
+        raise ValueError(f"velocity-error file {p} does not exist")
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"{p}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(doc, dict) or doc.get("schema") != VELOCITY_ERROR_SCHEMA:
+        raise ValueError(f"{p}: expected schema {VELOCITY_ERROR_SCHEMA!r}")
+    sec = doc.get(mode)
+    if not isinstance(sec, dict):
+        raise ValueError(f"{p}: no {mode!r} section")
+    try:
+        bias = tuple(float(sec["bias"][a]) for a in AXES)
+        sigma = tuple(float(sec["sigma"][a]) for a in AXES)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{p}: {mode}: bias and sigma need x y z roll pitch yaw numbers ({exc})") from None
+    return VelocityError(bias, sigma)
+
+
+def save_velocity_error(error: VelocityError, path: str | os.PathLike[str] | None = None, mode: str = "walk",
+                        info: dict | None = None) -> Path:
+    """Write ``error`` as ``mode``'s section of a velocity-error file (other sections kept), atomically.
+
+    Args:
+        error: the model.
+        path: the file (None: ``keizoku/robot/velocity_error.yaml``).
+        mode: the section.
+        info: how it was identified (stored under ``mode.identified``).
+
+    Returns:
+        The path written.
+    """
+    import tempfile
+
+    import yaml
+
+    p = Path(VELOCITY_ERROR_PATH if path is None else path)
+    doc: dict = {}
+    if p.exists():
+        try:
+            old = yaml.safe_load(p.read_text())
+            if isinstance(old, dict) and old.get("schema") == VELOCITY_ERROR_SCHEMA:
+                doc = old
+        except yaml.YAMLError:
+            doc = {}
+    doc["schema"] = VELOCITY_ERROR_SCHEMA
+    sec = {"bias": {a: round(float(b), 6) for a, b in zip(AXES, error.bias)},
+           "sigma": {a: round(float(s), 6) for a, s in zip(AXES, error.sigma)}}
+    if info:
+        sec["identified"] = info
+    doc[mode] = sec
+    body = _HEADER + yaml.safe_dump(doc, sort_keys=False, default_flow_style=False, width=200)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(body)
+    os.replace(tmp, p)
+    return p
 
 
 # --- control inputs ---------------------------------------------------------------------------

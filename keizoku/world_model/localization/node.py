@@ -20,8 +20,10 @@ tick (``period = 0``) it:
    ``odom_correction``.
 
 The locomotion mode is read from the world model's ``locomotion_mode`` (default ``walk``); a change
-swaps the motion model and keeps the estimate. Walking uses the controller's target velocity;
-driving and skating take their inputs from their skill through ``set_motion_input``.
+swaps the motion model and keeps the estimate (mean and covariance). Walking and standing use the
+controller's target velocity; driving and skating take their inputs from their skill through
+``set_motion_input``. The walking velocity error is the identified one in
+``keizoku/robot/velocity_error.yaml`` (``keizoku identify velocity-error``).
 
 The odometry origin is the controller's gait frame at start-up when the control input carries
 ``target_base_pose`` (``ControlStatus`` does): the pose then starts at that commanded pose, roll
@@ -46,8 +48,8 @@ from keizoku.world_model.estimator import ControlInput, Estimator
 from keizoku.world_model.types import PoseEstimate
 from keizoku.world_model.localization.fusion import FeedbackState, apply_offset, feedback_step, predict_feedback
 from keizoku.world_model.localization.motion_models import (
-    SIM_GAIT, CarInput, CarModel, MotionModel, SkateInput, SkateModel, VelocityError, WalkInput, WalkModel,
-    matrix_to_pose, pose_to_matrix, quat_xyzw_to_rpy, wrap_pose)
+    CarInput, CarModel, MotionModel, SkateInput, SkateModel, VelocityError, WalkInput, WalkModel,
+    load_velocity_error, matrix_to_pose, pose_to_matrix, quat_xyzw_to_rpy, wrap_pose)
 from keizoku.world_model.localization.particle_filter import (
     N_PARTICLES, RATE_HZ, SIGMA_RP, SIGMA_Z, Observation, ParticleFilter)
 from keizoku.world_model.localization.slam import (
@@ -58,6 +60,7 @@ from keizoku.world_model.localization.visual_odometry import (
 from keizoku.world_model.store import WorldModel
 
 LIDAR_FRAME = "head_lidar"
+GAIT_MODES = ("walk", "stand")  # modes whose motion input is the gait generator's target velocity
 log = logging.getLogger(__name__)
 
 
@@ -73,7 +76,7 @@ class LocalizationConfig:
 
     n_particles: int = N_PARTICLES
     rate_hz: float = RATE_HZ
-    walk_error: VelocityError = field(default_factory=lambda: SIM_GAIT)
+    walk_error: VelocityError = field(default_factory=load_velocity_error)  # keizoku/robot/velocity_error.yaml
     sigma_z: float = SIGMA_Z
     sigma_roll_pitch: float = SIGMA_RP
     initial_sigma: tuple[float, ...] = (0.01, 0.01, 0.01, 0.005, 0.005, 0.005)
@@ -177,8 +180,11 @@ class LocalizationNode(Estimator):
         self.config = config or LocalizationConfig()
         c = self.config
         self.kin = HeadKinematics(tuple(joint_names), frames=(CAMERA_FRAME, LIDAR_FRAME))
-        self.models: dict[str, MotionModel] = {"walk": WalkModel(c.walk_error), "drive": CarModel(),
-                                               "skate": SkateModel()}
+        # ``stand``: the gait model fed the gait target (zero at rest) without the walking bias, so
+        # a standing robot does not creep; its sigmas stay the walk's (conservative).
+        self.models: dict[str, MotionModel] = {
+            "walk": WalkModel(c.walk_error), "stand": WalkModel(VelocityError(sigma=c.walk_error.sigma), name="stand"),
+            "drive": CarModel(), "skate": SkateModel()}
         self.mode = "walk"
         self._bad_mode: str | None = None
         self.motion_input: Any = None
@@ -238,7 +244,7 @@ class LocalizationNode(Estimator):
         dt = t - self._t
         self._t = t
         self._set_mode(str(world.value("locomotion_mode", "walk") or "walk"))
-        if self.mode == "walk" and control is not None and dt > 0:
+        if self.mode in GAIT_MODES and control is not None and dt > 0:
             self._window.add(np.asarray(control.target_base_velocity, dtype=float).tolist(), dt)
         elif dt > 0:
             self._window.duration += dt
@@ -299,7 +305,7 @@ class LocalizationNode(Estimator):
 
     def _input(self):
         """The active model's input: the window's mean gait velocity, or the skill's input."""
-        if self.mode == "walk":
+        if self.mode in GAIT_MODES:
             return WalkInput(self._window.mean_velocity())
         u = self.motion_input
         if isinstance(u, SkateInput):
@@ -317,7 +323,7 @@ class LocalizationNode(Estimator):
         u = self._input()
         model = self.pf.model
         self.pf.predict(u, w.duration)
-        if self.mode == "walk":
+        if self.mode in GAIT_MODES:
             self.gait_T = self.gait_T @ w.T  # compose the window's motion
             _, self.gait_cov = model.propagate(matrix_to_pose(self.gait_T), self.gait_cov, u, w.duration)
         w.reset()
@@ -346,7 +352,8 @@ class LocalizationNode(Estimator):
                 self.feedbacks.append((image.stamp, reason))
         obs = Observation(
             vo_mean=vo_mean, vo_cov=vo_cov,
-            waist_height=float(control.target_waist_height) if (control is not None and self.mode == "walk") else None,
+            waist_height=(float(control.target_waist_height) if (control is not None and self.mode in GAIT_MODES)
+                          else None),
             sigma_z=c.sigma_z, imu_roll_pitch=quat_xyzw_to_rpy(frame.imu.orientation)[:2],
             sigma_roll_pitch=(c.sigma_roll_pitch, c.sigma_roll_pitch))
         self.pf.update(obs)
