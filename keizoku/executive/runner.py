@@ -128,13 +128,19 @@ class Runner:
             estimator; and, when the runner builds a simulator with its sensors on, localization
             (particle filter + visual odometry + virtual-scan SLAM) and the accumulated map, in
             that order (the map places scans with the pose localization just wrote).
+        localization: ``fused`` (the default estimators above) or ``gait``: no localization
+            estimator, so skills plan on the gait generator's odometry alone (the thesis's
+            feed-forward baseline, ch. 6 §3.2).
     """
 
     def __init__(self, mission: str | Path | Mission, scene: str | None = None, seed: int = 0,
                  style: str | Style = "during", realtime: bool = False, record: str | Path | None = None,
                  resume: str | Path | None = None, backend: RobotIO | None = None, *, sensors: bool = True,
                  max_seconds: float | None = None, skills: SkillRegistry | None = None,
-                 default_estimators: bool = True):
+                 default_estimators: bool = True, localization: str = "fused"):
+        if localization not in ("fused", "gait"):
+            raise RunnerError(f"unknown localization {localization!r}; use fused or gait")
+        self.localization = localization
         self.skills = skills if skills is not None else registry()
         self.mission = mission if isinstance(mission, Mission) else load_mission(mission, self.skills)
         self.style = Style(style)
@@ -199,10 +205,11 @@ class Runner:
         from keizoku.world_model.estimators import MapBuilder, ThermalEstimatorNode
 
         self.add_estimator(ThermalEstimatorNode())
-        if with_sensors:
+        if with_sensors and self.localization == "fused":
             from keizoku.world_model.localization.node import LocalizationConfig, LocalizationNode
 
             self.add_estimator(LocalizationNode(config=LocalizationConfig(seed=self.seed)))
+        if with_sensors:
             self.add_estimator(MapBuilder())
 
     def add_estimator(self, estimator: Estimator) -> None:
