@@ -63,3 +63,16 @@ def test_the_same_trials_on_a_local_ray_cluster(tmp_path, plugins_on_path):
     assert out["executor"] == "ray:local" and out["trials"] == 3
     assert by_seed[0]["success"] and by_seed[3]["value"] == 30
     assert "trial raised on purpose" in by_seed[1]["reason"]
+
+
+def test_bench_all_writes_latest_and_marks_what_is_not_measured(tmp_path, monkeypatch):
+    import keizoku.benchmarks as B
+    from keizoku.benchmarks.suite import bench_all
+
+    monkeypatch.setitem(B.BENCHMARKS, "missing", "keizoku.benchmarks.nothing_here:bench")
+    out = bench_all(["executive", "missing"], out_dir=tmp_path, timeout_s=600)
+    latest = json.loads((tmp_path / "latest.json").read_text())
+    assert latest["benchmarks"]["executive"]["overhead_ratio"] > 0
+    assert "error" in out["benchmarks"]["missing"]
+    assert "executive_vs_bare_py_trees" in latest["ratios"]
+    assert "not measured" in (tmp_path / "latest.md").read_text()
