@@ -262,3 +262,26 @@ def test_stiff_servo_in_contact_is_limited_and_released():
     assert not act[-1] and tau[-1] == pytest.approx(230.0, abs=1.0)  # released, tracking again
     after = t > 1.0
     assert np.max(np.abs(np.diff(tau[after]))) < 15.0  # the offset unwinds: no torque step
+
+
+def test_range_bounds_do_not_slow_the_law_inside_the_range():
+    """Joint-range bounds must change nothing while the reference stays inside them.
+
+    Regression: the anti-windup used to test ``(q_ref + dq) - q_ref == dq``, which rounding makes
+    false on most ticks for a non-zero q_ref, so the integral froze and a bounded joint tracked
+    τ_max seconds late (10-15 N m over it on a squeezing shoulder in the simulator).
+    """
+    params = limiter_params_from_servo(6000.0, 60.0, 0.2, 0.1)
+    q_ref = np.array([-0.7345678])
+    runs = []
+    for bounds in ({}, {"q_min": np.array([-3.0]), "q_max": np.array([3.0])}):
+        lim = TorqueLimiter(params, **bounds)
+        dq, taus = 0.0, []
+        for k in range(2000):
+            tau = np.array([182.0 + 0.6 * 6000.0 * dq])  # a load 60 % as stiff as the servo
+            tau_max = np.array([max(111.0, 160.0 - 15.0 * k * 2e-3)])
+            dq = float(lim.update(q_ref, tau, tau_max, 2e-3)[0] - q_ref[0])
+            taus.append(float(tau[0]))
+        runs.append(np.array(taus))
+    np.testing.assert_allclose(runs[1], runs[0], atol=1e-6)
+    assert abs(runs[1][-1] - 111.0) < 0.5

@@ -423,13 +423,17 @@ class TorqueLimiter:
             held = np.where(active, held, decayed)
         offset = np.where(run, dq_lim, held)
         q_out = q_ref + offset
+        free = run & (dq_lim == dq)
         if self._lo is not None:
             # An offset may not carry the reference out of the joint range (the backend rejects
             # it), nor further out when the plan itself is outside; it never moves a reference
             # it does not offset.
-            q_out = np.minimum(np.maximum(q_out, np.minimum(self._lo, q_ref)), np.maximum(self._hi, q_ref))
+            lo, hi = np.minimum(self._lo, q_ref), np.maximum(self._hi, q_ref)
+            # Clamped is decided on the comparison, not on (q_ref + dq) - q_ref == dq, which
+            # rounding makes false on most ticks and which froze the law's integral.
+            free &= (q_out >= lo) & (q_out <= hi)
+            q_out = np.minimum(np.maximum(q_out, lo), hi)
             offset = q_out - q_ref  # what the joint really gets; never wind up beyond the range
-        free = run & (offset == dq)
         # Anti-windup: the filter of a clamped joint holds its state (released joints' states are
         # reset when they engage again).
         self._x = np.where(free[:, None], x_next, self._x)
