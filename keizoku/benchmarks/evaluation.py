@@ -354,7 +354,8 @@ def _option_value(text: str) -> Any:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("experiment", metavar="EXPERIMENT",
-                        help=f"one of {', '.join(sorted(EXPERIMENTS))}, or module:attribute")
+                        help=f"one of {', '.join(sorted(EXPERIMENTS))}, module:attribute, or `thesis` "
+                             "(the thesis's six experiments, keizoku.benchmarks.thesis)")
     parser.add_argument("name", metavar="NAME", nargs="?", default=None,
                         help="what the experiment runs (the mission for `mission`)")
     parser.add_argument("--seeds", type=int, default=None, metavar="N", help="seeds 0..N-1")
@@ -372,9 +373,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="skip trials already in the results file")
     parser.add_argument("--json", action="store_true", help="print the batch as one JSON object")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--quick", action="store_true", help="thesis: a couple of seeds per batch")
+    parser.add_argument("--only", default=None, metavar="KEY,KEY", help="thesis: only these experiments")
+
+
+def _run_thesis(args: argparse.Namespace) -> int:
+    from keizoku.benchmarks.thesis import run_thesis
+
+    only = [k.strip() for k in args.only.split(",") if k.strip()] if args.only else None
+    result = run_thesis(only=only, quick=args.quick, seeds=args.seeds, workers=args.workers, ray_address=args.ray,
+                        resume=args.resume, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(result, default=_json_default))
+    else:
+        for key, entry in result["experiments"].items():
+            for label, batch in entry["batches"].items():
+                got = batch.get("error") or f"{batch.get('successes')}/{batch.get('trials')} succeeded"
+                print(f"{key} / {label}: {got}")
+        print("results in benchmarks/results/thesis.json; `keizoku report` turns them into a page")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.experiment == "thesis":
+        return _run_thesis(args)
     options: dict[str, Any] = {}
     if args.style:
         options["style"] = args.style

@@ -16,6 +16,8 @@ built. Scenes:
     room (x -3..7) split by a wall at x = 2 with a latched, hinged door (push to open).
 ``valve``
     room (x -7.5..2.5) with a valve wheel on the +x wall, 1.0-1.2 m high, 2.3 m ahead.
+``step_valve``
+    room (x -3..4.5) with the step 1.5 m ahead and the valve on the far wall (x = 4.5).
 ``drc_indoor`` (default)
     the main mission in order along +x: start area, the door wall at x = 2, then a 10 x 8 m room
     with the table and box (left of the path, x = 4.5), the step across the path (x = 7), the
@@ -185,6 +187,17 @@ def build_valve(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
                                  "1.0-1.2 m high, axis toward the robot")
 
 
+def build_step_valve(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
+    """The step across the path 1.5 m ahead, the valve on the wall 4.5 m ahead (mission step_valve)."""
+    ctx = SceneContext(spec, rng)
+    setup_visual(ctx)
+    _room(ctx, -3.0, 4.5)
+    add_step(ctx, 1.5 + ctx.jitter(0.05), ctx.jitter(0.05), yaw=math.radians(ctx.jitter(3.0)))
+    add_valve(ctx, 4.5, ctx.jitter(0.1))
+    return _finish(ctx, "step_valve", "a room with a 0.10-0.15 m step 1.5 m ahead and a valve wheel "
+                                      "on the wall 4.5 m ahead")
+
+
 def build_drc_indoor(spec: mujoco.MjSpec, rng: np.random.Generator) -> SceneInfo:
     """Start area (x -3..2), door wall at x = 2, mission room x 2..12, y -4..4, 3 m high.
 
@@ -223,6 +236,7 @@ SCENES: dict[str, SceneBuilder] = {
     "step": build_step,
     "door": build_door,
     "valve": build_valve,
+    "step_valve": build_step_valve,
     "drc_indoor": build_drc_indoor,
 }
 
