@@ -235,12 +235,13 @@ def step_plan(step_x: float, step_depth: float, step_height: float, origin_x: fl
     return plan
 
 
-def hold_box(sim: SimBackend, wbc: WholeBodyController, settle_s: float = 2.5) -> bool:
+def hold_box(sim: SimBackend, wbc: WholeBodyController, settle_s: float = 2.5,
+             on_tick: Callable[[], None] | None = None) -> bool:
     """Test set-up: put both palms in the carry pose and the box between them, then close the hands.
 
     The box is placed where its grasp frames meet the palms (simulator internals: a set-up step
     for controller trials, not a skill); the grasp itself still engages only within tolerance.
-    Returns True when both hands report "holding".
+    Returns True when both hands report "holding". ``on_tick`` is called after every tick.
     """
     import mujoco
 
@@ -253,7 +254,7 @@ def hold_box(sim: SimBackend, wbc: WholeBodyController, settle_s: float = 2.5) -
         T[:3, :3] = np.array([[1.0, 0, 0], [0, 0, sy], [0, -sy, 0]]).T
         T[:3, 3] = [0.42, sy * half, 0.12]
         wbc.move_hand(side, T, 2.0, frame="base")
-    if not step(sim, wbc, settle_s):
+    if not step(sim, wbc, settle_s, on_tick):
         return False
     m, d = sim.model, sim.data
     palm, site = m.site("left_palm").id, m.site("box_grasp_left").id
@@ -270,7 +271,7 @@ def hold_box(sim: SimBackend, wbc: WholeBodyController, settle_s: float = 2.5) -
     mujoco.mj_forward(m, d)
     wbc.grasp("left")
     wbc.grasp("right")
-    ok = step(sim, wbc, 0.5)
+    ok = step(sim, wbc, 0.5, on_tick)
     return ok and all(v == "holding" for v in sim.read().hand_state.values())
 
 
