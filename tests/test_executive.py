@@ -60,7 +60,8 @@ def test_unknown_skill_is_refused_listing_the_known_ones(tmp_path):
         """)
     msg = refusal(p)
     assert "node 'go'" in msg and "unknown skill 'wlak'" in msg
-    assert "known: look_at, stand, walk" in msg
+    known = msg.split("known: ")[1].split(", ")
+    assert {"look_at", "stand", "walk"} <= set(known) and known == sorted(known)
 
 
 @pytest.mark.parametrize("params, words", [

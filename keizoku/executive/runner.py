@@ -170,6 +170,7 @@ class Runner:
         self.tree = TreeTicker(self.root, self.clock.sim)
         self._movers = [n for n in self.tree.nodes
                         if isinstance(n, SkillBehaviour) and n.skill.category in PROGRESS_CATEGORIES]
+        self.tree.on_new_node.append(self._track_new_node)
         self.tree_rate: Rate = self.clock.add("tree", TREE_PERIOD_S)
         self.estimators: list[tuple[Estimator, Rate]] = []
         self.max_seconds = float(max_seconds if max_seconds is not None else self.mission.max_seconds)
@@ -211,6 +212,10 @@ class Runner:
             self.add_estimator(LocalizationNode(config=LocalizationConfig(seed=self.seed)))
         if with_sensors:
             self.add_estimator(MapBuilder())
+
+    def _track_new_node(self, node: Any) -> None:
+        if isinstance(node, SkillBehaviour) and node.skill.category in PROGRESS_CATEGORIES:
+            self._movers.append(node)
 
     def add_estimator(self, estimator: Estimator) -> None:
         """Run ``estimator`` every ``estimator.period`` s of sim time, after those added before it."""

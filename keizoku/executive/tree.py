@@ -71,6 +71,8 @@ class TreeTicker:
         self.durations: dict[str, float] = {}
         self._open: dict[py_trees.behaviour.Behaviour, float] = {}
         self.on_change: list[Callable[[float, py_trees.behaviour.Behaviour, Status, Status], None]] = []
+        # Nodes first ticked after construction (subtrees added at run time) are registered then.
+        self.on_new_node: list[Callable[[py_trees.behaviour.Behaviour], None]] = []
 
     def tick(self) -> Status:
         """One tick of the whole tree; returns the root's status."""
@@ -79,8 +81,11 @@ class TreeTicker:
         changed = []
         for node in self.root.tick():
             s = node.status
-            if last[node] is not s:
-                changed.append((node, last[node], s))
+            old = last.get(node)
+            if old is None:  # added at run time (an operator's task subtree)
+                old = self._register(node)
+            if old is not s:
+                changed.append((node, old, s))
                 last[node] = s
         self.count += 1
         for node, old, new in changed:
@@ -89,6 +94,16 @@ class TreeTicker:
             for node in [n for n in self._open if n.status is not Status.RUNNING]:
                 self._close(node, now)  # stopped by a parent after its own tick
         return self.root.status
+
+    def _register(self, node: py_trees.behaviour.Behaviour) -> Status:
+        self.nodes.append(node)
+        self.last[node] = Status.INVALID
+        if getattr(node, "is_task", False):
+            self.tasks.append(node)
+            self._task_set.add(node)
+        for fn in self.on_new_node:
+            fn(node)
+        return Status.INVALID
 
     def _transition(self, now: float, node, old: Status, new: Status) -> None:
         is_task = node in self._task_set
