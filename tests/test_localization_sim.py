@@ -15,9 +15,10 @@ from keizoku.world_model.store import WorldModel
 
 
 @pytest.fixture(scope="module")
-def walk():
-    """Settle, then walk 1.6 m forward and 0.3 rad left in the room (about 11 s, camera and lidar on)."""
-    return run_localization([(1.6, 0.0, 0.3)], seed=1)
+def walk(tmp_path_factory):
+    """Settle, then walk 1.6 m forward and 0.3 rad left in the room (about 11 s, camera and lidar on),
+    recorded to Rerun (both trajectories over the maps: issue 5's "Done when")."""
+    return run_localization([(1.6, 0.0, 0.3)], seed=1, record=tmp_path_factory.mktemp("rec") / "localize.rrd")
 
 
 def test_vo_runs_on_rendered_images_and_drifts_little(walk):
@@ -50,6 +51,27 @@ def test_pf_slam_is_accurate_and_pose_written(walk):
     src = node.sources
     assert set(src) == {"gait", "vo", "pf", "pf_slam"}
     assert all(isinstance(v, PoseEstimate) and v.cov.shape == (6, 6) for v in src.values())
+
+
+def test_recording_has_both_trajectories_and_both_maps(walk):
+    """Opened with Rerun's own reader: every source's trajectory, the truth, the two maps."""
+    import rerun.chunk
+
+    from keizoku.benchmarks.localize import LocalizationRecording
+
+    rec = walk.recording
+    chunks = list(rerun.chunk.RrdReader(rec["path"]).stream())
+    rows: dict[str, int] = {}
+    for c in chunks:
+        rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
+    for entity in LocalizationRecording.ENTITIES:
+        assert rows.get("/" + entity, 0) >= 2, (entity, sorted(rows))  # logged over time, not once
+    assert "/world/room" in rows and "/errors/pf_slam/xy_m" in rows
+    # the maps hold the room's walls: the corrected one sharp (the voxels are 2.5 cm)
+    walls = rec["map_wall_error"]
+    assert walls["pf_slam"]["points"] > 10000 and walls["gait"]["points"] > 10000
+    assert walls["pf_slam"]["p90_m"] < 0.03
+    assert walls["pf_slam"]["median_m"] <= walls["gait"]["median_m"] + 0.002
 
 
 def _frame(t, vel):

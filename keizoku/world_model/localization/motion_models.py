@@ -262,8 +262,10 @@ def velocity_error_windows(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity:
     """Local velocity errors ``(n, 6)`` over consecutive windows of ``window`` seconds.
 
     For each window the true displacement (position and rotation vector, in the window-start base
-    frame, divided by the window's length) minus the mean commanded velocity: one sample of the
-    error ``xdot - xdot~`` of Eq. 4.9.
+    frame, divided by the window's length) minus the commanded one (the commanded local velocity
+    integrated along its own arc over the window, as the filter integrates it): one sample of the
+    error ``xdot - xdot~`` of Eq. 4.9. Comparing with the plain mean command instead would count
+    the chord of every turn as a sideways error (``v w W / 2``: 1 cm/s at 0.2 m/s and 0.1 rad/s).
 
     Args:
         stamps: (T,) times [s], uniformly spaced and contiguous (no gaps).
@@ -289,8 +291,21 @@ def velocity_error_windows(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity:
         th = math.acos(c)
         v = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
         rot = v / 2 if th < 1e-9 else v * th / (2 * math.sin(th))
-        errs.append(np.concatenate([dp, rot / W]) - np.mean(cmd_velocity[i:i + k], axis=0))
+        errs.append(np.concatenate([dp, rot / W]) - _commanded_displacement(stamps[i:i + k + 1],
+                                                                            cmd_velocity[i:i + k]) / W)
     return np.array(errs).reshape(-1, 6)
+
+
+def _commanded_displacement(stamps: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+    """(6,) displacement of a local velocity command over ``stamps`` (``cmd[j]`` held from
+    ``stamps[j]`` to ``stamps[j + 1]``): position in the start frame along the commanded heading,
+    rotation to first order (a window's roll and pitch are a few mrad)."""
+    dts = np.diff(stamps)
+    th = np.concatenate([[np.zeros(3)], np.cumsum(cmd[:, 3:6] * dts[:, None], axis=0)[:-1]])
+    c, s = np.cos(th[:, 2]), np.sin(th[:, 2])
+    v = cmd[:, :3]
+    dp = np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1], v[:, 2]], axis=1) * dts[:, None]
+    return np.concatenate([dp.sum(axis=0), (cmd[:, 3:6] * dts[:, None]).sum(axis=0)])
 
 
 def fit_velocity_error(errors: np.ndarray, window: float = 1.0, step: float = 0.025,
@@ -334,7 +349,10 @@ def identify_velocity_error(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity
     return fit_velocity_error(velocity_error_windows(stamps, true_T, cmd_velocity, window), window, step, widen)
 
 
-# Identified in this simulator (``identify_velocity_error`` on a 107 s, 10 m rectangle walk in the
+# The fallback when keizoku/robot/velocity_error.yaml (written by ``keizoku identify velocity-error``,
+# which LocalizationConfig loads) is missing. An earlier fit, against the plain mean command of each
+# window (the chord of each turn counted as error; the tool now integrates the command along its
+# arc, which gives a smaller x sigma): identified in this simulator (on a 107 s, 10 m rectangle walk in the
 # room scene, seed 0: 1 s windows, 40 Hz steps, widened 1.5x). Against Table 4.1's gait column:
 # x 0.074 (0.075), y 0.091 (0.15), yaw 0.024 (0.15: the simulated robot turns as commanded far
 # better than real JAXON), z 0.011 (0.015), and roll/pitch 0.065/0.034 rad/s where the table has
