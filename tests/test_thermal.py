@@ -315,3 +315,131 @@ def test_high_load_profile_is_deterministic_and_high():
     for k in range(0, t.size, 10):
         peak = np.maximum(peak, est.update(tau[k], 1.0))
     assert np.all(peak > 60.0) and peak.max() > 85.0
+
+
+# -- the corrected heat input (copper at the winding, winding lag) ----------------------------------
+
+CORR = dict(k_h=2.8e-5, k_c=6.5e-3, alpha=0.0039, winding_ratio=0.25, lag_s=3.2)  # an ankle-like class
+
+
+def test_identify_corrected_recovers_the_thesis_pair():
+    """The extended fit on the thesis's own (lumped) motor finds no corrections and Table 3.1."""
+    T_a, tau = 25.0, 13.5
+    rng = np.random.default_rng(5)
+    h_t, h_T = simulate_lumped(HRP4R_KH, HRP4R_KC, tau, T_a, T_a, 4000.0)
+    c_t, c_T = simulate_lumped(HRP4R_KH, HRP4R_KC, 0.0, h_T[-1], T_a, 4000.0)
+    fit = th.identify_corrected([(h_t, h_T + rng.normal(0, 0.05, h_T.size), tau)],
+                                c_t, c_T + rng.normal(0, 0.05, c_T.size), T_a)
+    assert fit["k_h"] == pytest.approx(HRP4R_KH, rel=0.05)
+    assert fit["k_c"] == pytest.approx(HRP4R_KC, rel=0.05)
+    assert fit["time_constant_s"] == pytest.approx(526.0, rel=0.05)
+    assert fit["heating"][0]["steady_rise_c"] == pytest.approx(24.0, abs=0.5)
+    assert fit["alpha_per_k"] < 3e-4 and fit["winding_ratio"] == 0.0 and fit["winding_lag_s"] == 0.0
+
+
+def _corrected_runs(loads, p=CORR, T_a=25.0, dt=1.0, dur=2400.0):
+    """Heating runs from ambient at each load, then cooling after the first, with corrected_step."""
+    n = int(dur / dt)
+    runs, cool = [], None
+    for k, tau in enumerate(loads):
+        T, q = np.array([T_a]), np.zeros(1)
+        rec = np.empty(n)
+        for i in range(n):
+            rec[i] = T[0]
+            T, q = th.corrected_step(T, q, np.array([tau]), p["k_h"], p["k_c"], T_a, dt, p["alpha"],
+                                     p["winding_ratio"], p["lag_s"])
+        runs.append((np.arange(n) * dt, rec, tau))
+        if k == 0:
+            cool = np.empty(n)
+            for i in range(n):
+                cool[i] = T[0]
+                T, q = th.corrected_step(T, q, np.zeros(1), p["k_h"], p["k_c"], T_a, dt, p["alpha"],
+                                         p["winding_ratio"], p["lag_s"])
+    return runs, np.arange(n) * dt, cool
+
+
+def test_identify_corrected_round_trip():
+    runs, c_t, c_T = _corrected_runs([105.0, 52.0])
+    fit = th.identify_corrected(runs, c_t, c_T, 25.0)
+    assert fit["k_h"] == pytest.approx(CORR["k_h"], rel=0.01)
+    assert fit["k_c"] == pytest.approx(CORR["k_c"], rel=0.01)
+    assert fit["alpha_per_k"] == pytest.approx(CORR["alpha"], rel=0.03)
+    assert fit["winding_ratio"] == pytest.approx(CORR["winding_ratio"], rel=0.1)
+    assert fit["winding_lag_s"] == pytest.approx(CORR["lag_s"], rel=0.1)
+    rise = th.steady_rise(CORR["k_h"], CORR["k_c"], 105.0, CORR["alpha"], CORR["winding_ratio"])
+    assert fit["heating"][0]["steady_rise_c"] == pytest.approx(float(rise), rel=0.01)
+    # One heating load cannot separate rho from k_h: rho = 0, the copper at the node.
+    one = th.identify_corrected(runs[:1], c_t, c_T, 25.0)
+    assert one["winding_ratio"] == 0.0
+    with pytest.raises(ValueError):
+        th.identify_corrected([], c_t, c_T, 25.0)
+    with pytest.raises(ValueError, match="ambient"):  # a heating run that starts warm
+        th.identify_corrected([(runs[0][0], runs[0][1] + 20.0, 105.0)], c_t, c_T, 25.0)
+
+
+def test_corrected_step_is_step_size_robust_and_matches_the_estimator():
+    p = th.ThermalParams(("left_ankle_pitch",), ("ankle_pitch",), CORR["k_h"], CORR["k_c"], 100.0, 25.0,
+                         120.0, CORR["alpha"], winding_ratio=CORR["winding_ratio"],
+                         winding_lag_s=CORR["lag_s"])
+    assert p.corrected
+    t, tau = th.high_load_profile(p.continuous_torque(), 400.0, 0.05, seed=2)
+    ends = {}
+    for stride in (1, 10, 40):  # 0.05 s, 0.5 s and 2 s steps on the same heat (RMS torque)
+        est = th.ThermalEstimator(p)
+        T, q = np.array([25.0]), np.zeros(1)
+        taus = np.sqrt(np.mean(tau.reshape(-1, stride, 1) ** 2, axis=1))
+        for k, tk in enumerate(taus):
+            est.update(tk, 0.05 * stride)
+            if stride == 10:
+                T, q = th.corrected_step(T, q, tk, p.k_h, p.k_c, 25.0, 0.05 * stride, p.alpha,
+                                         p.winding_ratio, p.winding_lag_s)
+        if stride == 10:
+            np.testing.assert_allclose(est.T, T, atol=1e-9)  # the estimator is corrected_step
+        ends[stride] = float(est.T[0])
+    assert ends[10] == pytest.approx(ends[1], abs=0.005) and ends[40] == pytest.approx(ends[1], abs=0.02)
+    assert ends[1] > 30.0
+
+
+def test_corrected_limit_and_steady_state():
+    k_h, k_c, a, r = CORR["k_h"], CORR["k_c"], CORR["alpha"], CORR["winding_ratio"]
+    T = np.array([25.0, 60.0, 99.0, 100.0, 130.0])
+    lim = th.torque_limit(T, 100.0, 25.0, k_h, k_c, 120.0, a, r)
+    bracket = np.maximum((100.0 - T) / 120.0 + k_c * (T - 25.0), 0.0)
+    qa, qb = th.heat_input_terms(lim, k_h, k_c, a, r)
+    np.testing.assert_allclose(qa + qb * (T - 25.0), bracket, rtol=1e-9)  # tau_max's heat = Eq. 3.13's
+    assert np.all(lim < th.torque_limit(T, 100.0, 25.0, k_h, k_c, 120.0, a))  # winding hotter: less
+    c = th.continuous_torque(k_h, k_c, 100.0, 25.0, a, r)
+    assert th.steady_rise(k_h, k_c, c, a, r) == pytest.approx(75.0)
+    assert lim[3] == pytest.approx(c)
+    # Held at that torque the corrected model settles at T_max, its winding rho x 75 °C above.
+    p = th.ThermalParams(("left_ankle_pitch",), ("ankle_pitch",), k_h, k_c, 100.0, 25.0, 120.0, a,
+                         winding_ratio=r, winding_lag_s=CORR["lag_s"])
+    est = th.ThermalEstimator(p)
+    for _ in range(400):
+        est.update(np.array([float(c)]), 10.0)
+    assert est.T[0] == pytest.approx(100.0, abs=1e-3)
+    assert est.winding_temperature[0] == pytest.approx(100.0 + r * 75.0, abs=1e-2)
+    np.testing.assert_allclose(est.torque_limits(), [c], rtol=1e-6)
+
+
+def test_corrected_state_round_trip_and_file(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text(th.PARAMS_PATH.read_text())
+    th.write_identified(path, "knee", 8.7e-6, 7.2e-3, alpha=0.0039, winding_ratio=0.28, winding_lag_s=3.2)
+    p = th.load_thermal_params(path)
+    knee = p.index("left_knee")
+    assert (p.alpha[knee], p.winding_ratio[knee], p.winding_lag_s[knee]) == (0.0039, 0.28, 3.2)
+    assert p.winding_lag_s[p.index("left_elbow")] == 0.0  # other classes keep the thesis model
+    a = th.ThermalEstimator(p)
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        a.update(rng.normal(0.0, 120.0, 33), 0.01)
+    b = th.ThermalEstimator(p)
+    b.load_state_dict(json.loads(json.dumps(a.state_dict())))
+    tau = rng.normal(0.0, 120.0, 33)
+    np.testing.assert_array_equal(a.update(tau, 0.01), b.update(tau, 0.01))
+    np.testing.assert_array_equal(a.winding_temperature, b.winding_temperature)
+    with pytest.raises(ValueError):  # the returned estimate is a snapshot, not the state
+        a.update(tau, 0.01)[0] = 0.0
+    with pytest.raises(ValueError, match=">= 0"):
+        th.write_identified(path, "knee", 8.7e-6, 7.2e-3, winding_lag_s=-1.0)

@@ -12,8 +12,12 @@ import numpy as np
 import pytest
 
 from keizoku.robot.description import DRIVES, JOINT_NAMES
-from keizoku.sim.thermal_plant import (PLANT_CLASSES, WINDING_TRIP_C, ThermalPlant,
-                                       heating_cooling_run, tracking_benchmark)
+from keizoku.sim.thermal_plant import (
+    PLANT_CLASSES,
+    WINDING_TRIP_C,
+    ThermalPlant,
+    heating_cooling_run,
+)
 from keizoku.world_model import thermal as th
 
 KNEE = JOINT_NAMES.index("left_knee")
@@ -165,21 +169,32 @@ def test_identification_on_the_plant_finds_its_housing_equivalent():
 
 
 def test_identified_estimator_tracks_plant_over_30_minutes():
-    """Issue 4's benchmark: identify on the plant, then track a 30-minute high-load profile.
+    """Issue 4's benchmark figure: identify on the plant, then track a 30-minute high-load profile.
 
-    Against the housing (the sensed temperature the thesis validated against). Reported for the
-    thesis's model (alpha = 0) and with the copper correction (alpha = 0.0039/K): the plant's
-    copper loss grows ≈ 30 % from ambient to T_max, which one constant k_h cannot follow over
-    the profile's swing; the thesis's ≈ 1 °C was at a 24 °C rise.
+    Against the housing (the sensed temperature the thesis validated against), with the
+    identification of ``keizoku identify thermal`` (noisy housing sensor). The thesis's model
+    (k_h, k_c by Eqs. 3.8-3.10) cannot follow the plant's copper loss, which grows ≈ 30 % from
+    ambient to T_max, mostly in the winding that leads the housing; the corrected model (the
+    default identification) stays within the thesis's ≈ 1 °C.
     """
-    thesis = tracking_benchmark(alpha=0.0)
-    copper = tracking_benchmark(alpha=0.0039)
-    for label, r in (("thesis model", thesis), ("copper-corrected", copper)):
-        print(f"\n[thermal benchmark] {label}: max |estimate - housing| = {r['max_abs_error_c']:.2f} °C "
-              f"(worst {r['worst_joint']}), max |estimate - winding| = "
-              f"{r['max_abs_error_winding_c']:.1f} °C, plant peaks housing {r['peak_housing_c']:.1f} °C"
-              f" / winding {r['peak_winding_c']:.1f} °C")
-    assert copper["tripped"] == 0 and copper["peak_housing_c"] > 95.0  # a high-load profile
-    assert copper["max_abs_error_c"] < 3.0
-    assert thesis["max_abs_error_c"] < 10.0
-    assert copper["max_abs_error_c"] < 0.5 * thesis["max_abs_error_c"]
+    from keizoku.benchmarks.thermal import (
+        MODELS,
+        identify_on_plant,
+        params_with_fits,
+        track_plant,
+    )
+
+    prior = th.load_thermal_params()
+    params = {m: params_with_fits(prior, identify_on_plant(prior, model=m, seed=3)) for m in MODELS}
+    tr = track_plant(params, 1.1 * params["corrected"].continuous_torque(), seed=3)
+    c, t = tr["corrected"], tr["thesis"]
+    print(f"\n[thermal benchmark] corrected: max |estimate - housing| = {c['max_abs_error_c']:.2f} °C "
+          f"(worst {c['worst_joint']}); thesis model: {t['max_abs_error_c']:.2f} °C; plant peaks "
+          f"housing {tr['plant']['peak_housing_c']:.1f} °C / winding {tr['plant']['peak_winding_c']:.1f} °C")
+    assert tr["plant"]["tripped"] == 0 and tr["plant"]["peak_housing_c"] > 90.0  # a high-load profile
+    assert c["max_abs_error_c"] < 1.0
+    assert abs(c["mean_signed_error_c"]) < 0.2  # no bias either
+    assert t["max_abs_error_c"] > 3.0  # the thesis's model on the same runs: the gap is real
+    # The winding estimate (node + rho x the heat flow) follows the plant's winding within a few °C,
+    # where the housing-referenced thesis model misses it by over 15 °C.
+    assert c["max_abs_error_winding_c"] < 6.0 and t["max_abs_error_winding_c"] > 15.0

@@ -8,8 +8,11 @@
 #   T_max_c    limit on the estimate, Eq. 3.14   [degC]  (margin below the 150-155 degC winding cut-off)
 #   T_a_c      ambient temperature               [degC]
 #   horizon_s  look-ahead of Eq. 3.14            [s]     (thesis: 120 s)
-#   alpha_per_k  optional copper correction, k_h(T) = k_h*(1 + alpha*(T - T_a))  [1/K]
-#              (0 = the thesis's model; copper 0.0039. Identify k_h with the same alpha.)
+# Optional corrections of the heat input (all 0 = the thesis's model; see the module docstring):
+#   alpha_per_k    copper: k_h(T_w) = k_h*(1 + alpha*(T_w - T_a)), k_h at ambient   [1/K]
+#   winding_ratio  winding above the node, T_w = T + (rho/k_c)*q (rho x the steady rise) [-]
+#   winding_lag_s  heat reaches the node through the winding's lag                  [s]
+# `keizoku identify thermal` fits all of them (Eqs. 3.5-3.10 extended; --thesis-model: k_h, k_c only).
 # Classes are the drive classes of keizoku/robot/description.py (DRIVES). `defaults` fill keys a
 # class leaves out; `joints` may override single joints by name (same keys).
 schema: keizoku.thermal_params/1
@@ -18,6 +21,8 @@ defaults:
   T_a_c: 25.0
   horizon_s: 120.0
   alpha_per_k: 0.0
+  winding_ratio: 0.0
+  winding_lag_s: 0.0
 classes:
   hip_yaw:
     k_h: 4.1e-05

@@ -291,8 +291,7 @@ class ThermalPlant:
 
 
 # ------------------------------------------------------------------------------------------------
-# Identification runs and the estimator-vs-plant benchmark (tests, `keizoku identify thermal`,
-# `keizoku bench thermal`)
+# Identification runs (`keizoku identify thermal`, `keizoku bench thermal`: keizoku.benchmarks.thermal)
 # ------------------------------------------------------------------------------------------------
 
 
@@ -343,63 +342,3 @@ def heating_cooling_run(tau_load: np.ndarray, *, heating_s: float = 2400.0, cool
             # An axis that tripped stopped heating: its curve is not a constant-load response.
             out["tripped"] = plant.tripped
     return out
-
-
-def tracking_benchmark(*, alpha: float = 0.0, id_fraction: float = 0.85, duration_s: float = 1800.0,
-                       dt: float = 0.1, noise_c: float = 0.05, seed: int = 0,
-                       params_path: str | None = None) -> dict[str, Any]:
-    """Identify the lumped estimator on this plant, then track the plant over a high-load profile.
-
-    1. Heating/cooling runs on the housing sensor (noise ``noise_c``) at ``id_fraction`` of the
-       estimator defaults' continuous torque; fit k_h, k_c per joint (Eqs. 3.8-3.10).
-    2. Drive a fresh plant and the identified estimator with the same 30-minute
-       :func:`~keizoku.world_model.thermal.high_load_profile` (reference: the defaults' continuous
-       torque) and record |estimate - plant|.
-
-    Args:
-        alpha: copper coefficient for the estimator [1/K] (0: the thesis's model).
-        id_fraction: identification load as a fraction of the continuous torque.
-        duration_s: profile length [s].
-        dt: estimator and plant step [s].
-        noise_c: housing sensor noise in the identification runs [°C].
-        seed: profile and noise seed.
-        params_path: estimator defaults (None: the robot's thermal_params.yaml).
-
-    Returns:
-        ``max_abs_error_c`` (against the housing, the benchmark figure), ``max_abs_error_winding_c``,
-        ``per_joint_max_error_c``, identified ``k_h``/``k_c``, and the plant's peak temperatures.
-    """
-    from keizoku.world_model import thermal  # sim may read the estimator; the reverse never
-
-    defaults = thermal.load_thermal_params(params_path)
-    tau_ref = thermal.continuous_torque(defaults.k_h, defaults.k_c, defaults.T_max, defaults.T_a)
-    plant = ThermalPlant(defaults.joint_names, ambient_c=float(defaults.T_a[0]))
-    tau_id = id_fraction * tau_ref
-    runs = heating_cooling_run(tau_id, noise_c=noise_c, seed=seed + 1, plant=plant)
-    if runs["tripped"].any():
-        hot = [n for n, tr in zip(defaults.joint_names, runs["tripped"]) if tr]
-        raise ValueError(f"identification load tripped {', '.join(hot)}: lower id_fraction")
-    k_h, k_c = thermal.identify(runs["heating_t"], runs["heating_T"], runs["cooling_t"],
-                                runs["cooling_T"], defaults.T_a, tau_id, alpha)
-    ident = thermal.ThermalParams(defaults.joint_names, defaults.joint_classes, k_h, k_c,
-                                  defaults.T_max, defaults.T_a, defaults.horizon, alpha)
-    t, tau = thermal.high_load_profile(tau_ref, duration_s, dt, seed)
-    plant = ThermalPlant(defaults.joint_names, ambient_c=float(defaults.T_a[0]))
-    est = thermal.ThermalEstimator(ident)
-    err_h = np.zeros(len(defaults.joint_names))
-    err_w = np.zeros_like(err_h)
-    peak_h = np.zeros_like(err_h)
-    peak_w = np.zeros_like(err_h)
-    for k in range(t.size):
-        plant.step(tau[k], dt)
-        T = est.update(tau[k], dt)
-        np.maximum(err_h, np.abs(T - plant._Th), out=err_h)
-        np.maximum(err_w, np.abs(T - plant._Tw), out=err_w)
-        np.maximum(peak_h, plant._Th, out=peak_h)
-        np.maximum(peak_w, plant._Tw, out=peak_w)
-    return {"max_abs_error_c": float(err_h.max()), "max_abs_error_winding_c": float(err_w.max()),
-            "worst_joint": defaults.joint_names[int(err_h.argmax())],
-            "per_joint_max_error_c": dict(zip(defaults.joint_names, err_h.round(3).tolist())),
-            "k_h": k_h, "k_c": k_c, "alpha": alpha, "id_fraction": id_fraction,
-            "peak_housing_c": float(peak_h.max()), "peak_winding_c": float(peak_w.max()),
-            "tripped": int(plant._tripped.sum())}
