@@ -1,0 +1,215 @@
+"""The footstep planner (keizoku.skills.footstep_planner) on synthetic heightmaps, no physics.
+
+Terrain is a 2 cm heightmap built from boxes; obstacles go into a real python-fcl octree
+(``keizoku.world_model.mapping.CollisionMap``) from points on their surfaces, queried with the
+body box and its foot band, as the walk skill does with the accumulated map.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from keizoku.control.footsteps import Footstep, validate_sequence
+from keizoku.skills.footstep_planner import (
+    PlannerParams, body_box_check, plan_footsteps, plane_labels, soles_overlap, within_limits)
+from keizoku.world_model.mapping import CollisionMap
+from keizoku.world_model.types import Plane
+
+RES = 0.02
+ORIGIN = (-1.0, -3.0)
+SHAPE = (300, 500)  # 6 m (y) x 10 m (x)
+P = PlannerParams()
+LEFT, RIGHT = Footstep("left", 0.0, 0.1, 0.0), Footstep("right", 0.0, -0.1, 0.0)
+
+
+def grid() -> tuple[np.ndarray, np.ndarray]:
+    xs = ORIGIN[0] + (np.arange(SHAPE[1]) + 0.5) * RES
+    ys = ORIGIN[1] + (np.arange(SHAPE[0]) + 0.5) * RES
+    return np.meshgrid(xs, ys)
+
+
+def terrain(boxes) -> np.ndarray:
+    """Heightmap of the floor with boxes (x0, x1, y0, y1, height) on it."""
+    X, Y = grid()
+    h = np.zeros(SHAPE, np.float32)
+    for x0, x1, y0, y1, top in boxes:
+        inside = (X >= x0) & (X < x1) & (Y >= y0) & (Y < y1)
+        h[inside] = np.maximum(h[inside], top)
+    return h
+
+
+def box_points(boxes, step: float = 0.025) -> np.ndarray:
+    """Points on the boxes' surfaces (as the laser sees them) plus the floor around."""
+    pts = []
+    for x0, x1, y0, y1, top in boxes:
+        g = np.mgrid[x0:x1 + 1e-9:step, y0:y1 + 1e-9:step, 0:top + 1e-9:step].reshape(3, -1).T
+        on = (np.isclose(g[:, 0], x0) | (g[:, 0] >= x1 - step) | np.isclose(g[:, 1], y0)
+              | (g[:, 1] >= y1 - step) | (g[:, 2] >= top - step))
+        pts.append(g[on])
+    floor = np.mgrid[-1:9:0.05, -3:3:0.05].reshape(2, -1).T
+    pts.append(np.c_[floor, np.full(len(floor), 0.01)])
+    return np.concatenate(pts)
+
+
+def rect_plane(x0, x1, y0, y1, z) -> Plane:
+    poly = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+    return Plane(normal=(0, 0, 1), offset=-z, inliers=1000, polygon=poly, centroid=poly.mean(axis=0))
+
+
+def stance_xy(steps):
+    a, b = steps[-2], steps[-1]
+    return (a.x + b.x) / 2, (a.y + b.y) / 2, a.yaw
+
+
+def assert_walkable(steps, over: tuple[float, float] | None = None):
+    """Gait limits, no crossed soles; a long step only over the ``over`` x range."""
+    validate_sequence(steps)
+    feet = {"left": LEFT, "right": RIGHT}
+    for f in steps:
+        stance = feet["right" if f.side == "left" else "left"]
+        crosses = over is not None and min(stance.x, f.x) < over[0] and max(stance.x, f.x) > over[1]
+        limits = PlannerParams(max_forward=P.climb_forward) if crosses else P
+        assert within_limits(stance, f, limits), f
+        assert not soles_overlap([stance.x, stance.y, stance.yaw], [f.x, f.y, f.yaw], P.foot_length,
+                                 P.foot_width)[0]
+        feet[f.side] = f
+
+
+def sole_cells(f: Footstep, h: np.ndarray) -> np.ndarray:
+    X, Y = grid()
+    c, s = math.cos(f.yaw), math.sin(f.yaw)
+    u = c * (X - f.x) + s * (Y - f.y)
+    v = -s * (X - f.x) + c * (Y - f.y)
+    return h[(np.abs(u) <= P.foot_length / 2) & (np.abs(v) <= P.foot_width / 2)]
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def test_flat_floor_plans_straight_fast_and_ends_in_the_goal_stance():
+    h = terrain([])
+    plan = plan_footsteps(LEFT, RIGHT, (7.0, 0.5, 0.3), h, ORIGIN, RES)
+    assert plan.ok, plan.reason
+    assert_walkable(plan.footsteps)
+    x, y, yaw = stance_xy(plan.footsteps)
+    assert (x, y, yaw) == pytest.approx((7.0, 0.5, 0.3), abs=1e-6)
+    assert all(abs(f.z) < 1e-6 for f in plan.footsteps)
+    assert len(plan.footsteps) <= 7.0 / 0.25 * 1.3 + 4
+
+
+def test_turns_in_place_and_needs_no_step_at_the_goal():
+    plan = plan_footsteps(LEFT, RIGHT, (0.0, 0.0, math.pi), terrain([]), ORIGIN, RES)
+    assert plan.ok, plan.reason
+    assert_walkable(plan.footsteps)
+    assert max(math.hypot(f.x, f.y) for f in plan.footsteps) < 0.35  # turned on the spot
+    here = plan_footsteps(LEFT, RIGHT, (0.0, 0.0, 0.0), terrain([]), ORIGIN, RES)
+    assert here.ok and here.footsteps == []  # already there
+
+
+def test_no_map_means_flat_floor_at_the_feet():
+    left, right = LEFT.moved(dz=0.05), RIGHT.moved(dz=0.05)
+    plan = plan_footsteps(left, right, (2.0, 0.0, 0.0), None)
+    assert plan.ok and all(f.z == pytest.approx(0.05) for f in plan.footsteps)
+    assert math.isnan(plan.start_z)
+
+
+@pytest.mark.parametrize("height", [0.10, 0.15])
+def test_steps_up_onto_the_step_on_its_plane_and_down_the_far_side(height):
+    step = (1.5, 2.1, -0.6, 0.6, height)
+    # The map's noise: +-1 cm on every cell; the planes carry the true heights (global detection).
+    rng = np.random.default_rng(0)
+    h = terrain([step]) + rng.uniform(-0.01, 0.01, SHAPE).astype(np.float32)
+    planes = [rect_plane(-1, 9, -3, 3, 0.0), rect_plane(1.5, 2.1, -0.6, 0.6, height)]
+    labels, used = plane_labels(h, ORIGIN, RES, planes)
+    assert len(used) == 2 and (labels >= 0).mean() > 0.99
+    for goal in ((1.8, 0.0, 0.0), (3.0, 0.0, 0.0)):
+        plan = plan_footsteps(LEFT, RIGHT, goal, h, ORIGIN, RES, planes)
+        assert plan.ok, plan.reason
+        assert_walkable(plan.footsteps)
+        assert stance_xy(plan.footsteps)[:2] == pytest.approx(goal[:2], abs=1e-6)
+        on_top = [f for f in plan.footsteps if 1.5 < f.x < 2.1]
+        assert len(on_top) >= 2
+        for f in plan.footsteps:
+            cells = sole_cells(f, terrain([step]))
+            assert np.ptp(cells) == 0.0, f"sole straddles the edge: {f}"  # fully on one surface
+            assert f.z == pytest.approx(cells[0], abs=1e-4)  # snapped to the plane, not the noise
+        if goal[0] > 2.5:
+            assert plan.footsteps[-1].z == pytest.approx(0.0, abs=1e-4)
+
+
+def test_a_step_too_high_is_not_climbed_and_the_planner_says_why():
+    wall = (1.5, 2.1, -3.0, 3.0, 0.3)  # a 30 cm block across the whole window
+    plan = plan_footsteps(LEFT, RIGHT, (3.0, 0.0, 0.0), terrain([wall]), ORIGIN, RES,
+                          params=PlannerParams(max_expansions=3000))
+    assert not plan.ok and plan.footsteps == []
+    assert plan.reason.startswith("no plan:")
+
+
+def test_goes_through_the_gap_in_a_wall():
+    gap = (0.4, 1.4)
+    walls = [(1.5, 1.6, -3.0, gap[0], 2.0), (1.5, 1.6, gap[1], 3.0, 2.0)]
+    h = terrain(walls)
+    cmap = CollisionMap(box_points(walls))
+    plan = plan_footsteps(LEFT, RIGHT, (3.0, 0.0, 0.0), h, ORIGIN, RES, collides=body_box_check(cmap))
+    assert plan.ok, plan.reason
+    assert_walkable(plan.footsteps)
+    mids = [((a.x + b.x) / 2, (a.y + b.y) / 2) for a, b in zip(plan.footsteps, plan.footsteps[1:])]
+    crossing = [m for m in mids if 1.35 < m[0] < 1.75]
+    assert crossing and all(gap[0] + 0.25 < y < gap[1] - 0.25 for _, y in crossing), crossing
+    assert plan.seconds < 2.0
+
+
+def test_walks_around_an_obstacle_the_body_would_hit_but_over_a_low_bar():
+    post = (1.2, 1.7, -0.4, 0.4, 1.0)  # 1 m high: the body box hits it
+    bar = (2.7, 2.76, -3.0, 3.0, 0.04)  # 4 cm: inside the foot band and low enough to step over
+    h = terrain([post, bar])
+    check = body_box_check(CollisionMap(box_points([post, bar])))
+    plan = plan_footsteps(LEFT, RIGHT, (3.5, 0.0, 0.0), h, ORIGIN, RES, collides=check)
+    assert plan.ok, plan.reason
+    assert_walkable(plan.footsteps, over=(2.7, 2.76))
+    near = [f for f in plan.footsteps if 0.9 < f.x < 2.0]
+    assert near and all(abs(f.y) > 0.4 + 0.1 for f in near)  # went round, not through
+    assert not any(2.7 - 0.15 < f.x < 2.76 + 0.15 for f in plan.footsteps)  # no sole on the bar
+    # The straight line is blocked: the body box there collides, the post is not in the band.
+    assert check(1.45, 0.0, 0.0, 0.0) and not check(2.73, 0.0, 0.0, 0.0)
+
+
+def test_no_plan_reasons():
+    post = (1.2, 1.7, -0.4, 0.4, 1.0)
+    room = [(1.0, 1.1, -1.0, 1.0, 2.0), (3.0, 3.1, -1.0, 1.0, 2.0), (1.0, 3.1, -1.1, -1.0, 2.0),
+            (1.0, 3.1, 1.0, 1.1, 2.0)]  # a closed room
+    h = terrain([post])
+    check = body_box_check(CollisionMap(box_points([post])))
+    deep = body_box_check(CollisionMap(box_points([post])), size=(0.6, 0.62, 1.75))
+    hit = plan_footsteps(LEFT, RIGHT, (0.95, 0.0, 0.0), h, ORIGIN, RES, collides=deep)
+    assert not hit.ok and hit.reason == "no plan: the goal stance (0.95, 0.00) is in collision with the map"
+    edge = plan_footsteps(LEFT, RIGHT, (1.2, 0.0, 0.0), h, ORIGIN, RES, collides=check)
+    assert not edge.ok and edge.reason == "no plan: the goal stance (1.20, 0.00) is on an edge or uneven ground"
+    hr = terrain(room)
+    shut = plan_footsteps(LEFT, RIGHT, (2.0, 0.0, 0.0), hr, ORIGIN, RES,
+                          collides=body_box_check(CollisionMap(box_points(room))),
+                          params=PlannerParams(max_expansions=4000))
+    assert not shut.ok and shut.reason.startswith("no plan:")
+    unknown = terrain([])
+    unknown[:, 200:] = np.nan  # never seen beyond x = 3 m
+    far = plan_footsteps(LEFT, RIGHT, (4.0, 0.0, 0.0), unknown, ORIGIN, RES)
+    assert not far.ok and "unknown (unmapped) terrain" in far.reason
+
+
+def test_unknown_cells_under_the_feet_are_the_ground_they_stand_on():
+    h = terrain([])
+    h[140:160, 40:60] = np.nan  # the robot's own body hides the floor at its feet
+    plan = plan_footsteps(LEFT, RIGHT, (1.0, 0.0, 0.0), h, ORIGIN, RES)
+    assert plan.ok, plan.reason
+
+
+def test_first_side_and_bad_input():
+    plan = plan_footsteps(LEFT, RIGHT, (1.0, 0.0, 0.0), terrain([]), ORIGIN, RES, first="right")
+    assert plan.ok and plan.footsteps[0].side == "right"
+    with pytest.raises(ValueError, match="first must be"):
+        plan_footsteps(LEFT, RIGHT, (1.0, 0.0, 0.0), first="up")
+    with pytest.raises(ValueError, match="origin"):
+        plan_footsteps(LEFT, RIGHT, (1.0, 0.0, 0.0), terrain([]))
