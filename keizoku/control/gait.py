@@ -102,6 +102,8 @@ class GaitGenerator:
         self._velocity_cmd: tuple[float, float, float] | None = None
         self._pending: list[Footstep] | None = None
         self._swing_start: dict[str, tuple[float, np.ndarray]] = {}
+        self._part_cache: tuple | None = None  # (trajectory, part t_start, _Part, t asked)
+        self._key_cache: tuple | None = None  # (trajectory, t, support key) of the last step
         self._stand_feet = (Footstep.from_matrix("left", robot.get_T_world_left()),
                             Footstep.from_matrix("right", robot.get_T_world_right()))
         self.planned: list[Footstep] = []  # not yet landed, the one in flight first
@@ -158,9 +160,14 @@ class GaitGenerator:
     def step(self, dt: float) -> GaitTargets:
         """Advance the clock by ``dt``; note landings; return the targets."""
         if self.trajectory is not None:
-            before = self._support_key(self.t)
+            kc = self._key_cache
+            # The key at the old t is the one the last tick found after advancing (same trajectory).
+            before = kc[2] if kc is not None and kc[0] is self.trajectory and kc[1] == self.t else \
+                self._support_key(self.t)
             self.t += dt
-            after = self._support_key(min(self.t, self.trajectory.t_end))
+            t_after = min(self.t, self.trajectory.t_end)
+            after = self._support_key(t_after)
+            self._key_cache = (self.trajectory, t_after, after)
             if before[0] != "both" and after != before and self.planned:
                 self.landed.append(self.planned.pop(0))  # the swing foot came down
             if self._velocity_cmd is not None and self._can_replan() and before != after:
@@ -181,10 +188,11 @@ class GaitGenerator:
                                _rot_z(yaw) @ _rot_y(self.params.trunk_pitch), "both", False)
         tr = self.trajectory
         tt = min(self.t, tr.t_end)
+        part = self._part(tt)
         com = np.array(tr.get_p_world_CoM(tt))
         com[2] = self._support_height(tt) + self.params.com_height
-        both = tr.support_is_both(tt)
-        support = "both" if both else str(tr.support_side(tt))
+        both = part.both
+        support = part.support
         feet = {"left": np.array(tr.get_T_world_left(tt)), "right": np.array(tr.get_T_world_right(tt))}
         if not both:
             flying = other(support)
@@ -202,7 +210,8 @@ class GaitGenerator:
         landing) continues from where the foot is.
         """
         tr = self.trajectory
-        t_support = float(tr.get_support(t).t_start)
+        part = self._part(t)
+        t_support = part.support_t_start
         rec = self._swing_start.get(side)
         if rec is None or abs(rec[0] - t_support) > 1e-6:
             prev = tr.get_support(t_support - 1e-4)
@@ -212,8 +221,8 @@ class GaitGenerator:
                 start = np.array(tr.get_T_world_left(t) if side == "left" else tr.get_T_world_right(t))[:3, 3]
             rec = self._swing_start[side] = (t_support, start)
         t0, start = rec
-        t1 = tr.get_part_t_end(t)
-        end = np.array(tr.get_next_support(t, 1).footstep_frame(_SIDE[side]))[:3, 3]
+        t1 = part.t_end
+        end = part.landing(side)
         s = (t - t0) / max(t1 - t0, 1e-6)
         dz = end[2] - start[2]
         # Phases (fractions of the swing): (rise end, travel start, travel end, descent start).
@@ -249,8 +258,22 @@ class GaitGenerator:
 
     # --- internals -----------------------------------------------------------------------------
     def _support_key(self, t: float) -> tuple[str, float]:
-        s = self.trajectory.get_support(t)
-        return ("both" if s.is_both() else str(s.side()), round(float(self.trajectory.get_part_t_start(t)), 6))
+        return self._part(t).key
+
+    def _part(self, t: float) -> "_Part":
+        """What stays constant over the trajectory part containing ``t`` (memoised per part).
+
+        One PlaCo call per look-up (the part's start time identifies it); the support, the next
+        support's footstep frames and the heights are read once per part instead of every tick.
+        """
+        tr = self.trajectory
+        c = self._part_cache
+        if c is not None and c[0] is tr and c[3] == t:  # asked again at the same instant
+            return c[2]
+        t0 = tr.get_part_t_start(t)
+        part = c[2] if c is not None and c[0] is tr and c[1] == t0 else _Part(self, tr, t, t0)
+        self._part_cache = (tr, t0, part, t)
+        return part
 
     def _can_replan(self) -> bool:
         return self.trajectory is not None and self.wpg.can_replan_supports(self.trajectory, self.t)
@@ -348,33 +371,11 @@ class GaitGenerator:
         stance foot (the mean of both feet at the start and end of a walk). Stepping up keeps the
         body low until the raised foot bears weight.
         """
-        tr = self.trajectory
-        sup = tr.get_support(t)
-        t0, t1 = tr.get_part_t_start(t), tr.get_part_t_end(t)
-        a = (t - t0) / max(t1 - t0, 1e-6)
-        if not sup.is_both():
-            return self._single_support_height(sup, tr.get_next_support(t, 1), a)
-        zl = float(np.array(sup.footstep_frame(_SIDE["left"]))[2, 3])
-        zr = float(np.array(sup.footstep_frame(_SIDE["right"]))[2, 3])
-        if sup.start:
-            return (zl + zr) / 2
-        # The previous support, found through get_support(): PlaCo 0.10.2's get_prev_support()
-        # assigns through a reference into the trajectory's parts and corrupts the trajectory
-        # (the double support it is called from becomes a copy of the single support before it).
-        prev = tr.get_support(t0 - 1e-4)
-        if prev.is_both():
-            return (zl + zr) / 2
-        z_from = self._single_support_height(prev, sup, 1.0)
-        z_to = (zl + zr) / 2 if sup.end else (zl if str(prev.side()) == "right" else zr)
-        return z_from + (z_to - z_from) * _smooth(a)
+        part = self._part(t)
+        a = (t - part.t_start) / max(part.t_end - part.t_start, 1e-6)
+        return part.z_from + (part.z_to - part.z_from) * _smooth(a)
 
     DESCENT = 0.5
-
-    def _single_support_height(self, sup, nxt, a: float) -> float:
-        side = str(sup.side())
-        z_st = float(np.array(sup.footstep_frame(sup.side()))[2, 3])
-        z_land = float(np.array(nxt.footstep_frame(_SIDE[other(side)]))[2, 3])
-        return z_st - self.DESCENT * max(0.0, z_st - z_land) * _smooth(a)
 
     def _finish(self) -> None:
         tr = self.trajectory
@@ -386,6 +387,59 @@ class GaitGenerator:
         self.planned = []
         self._velocity_cmd = None
         self._pending = None
+
+
+class _Part:
+    """Constants of one trajectory part (a single or double support phase) for the per-tick targets.
+
+    The support height the CoM is measured from is ``z_from + (z_to - z_from) * smooth(a)`` over
+    the part's phase ``a`` (see :meth:`GaitGenerator._support_height`).
+    """
+
+    def __init__(self, gait: GaitGenerator, tr, t: float, t0: float):
+        sup = tr.get_support(t)
+        self.t_start, self.t_end = t0, tr.get_part_t_end(t)
+        self.both = bool(sup.is_both())
+        self.support = "both" if self.both else str(sup.side())
+        self.key = (self.support, round(float(t0), 6))
+        self.support_t_start = float(sup.t_start)
+        self._tr, self._t = tr, t
+        self._landing: dict[str, np.ndarray] = {}
+        if not self.both:
+            # Single support: the stance foot's height, lowered during a step down.
+            nxt = tr.get_next_support(t, 1)
+            z_st, z_land = _support_heights(sup, nxt)
+            self.z_from, self.z_to = z_st, z_st - gait.DESCENT * max(0.0, z_st - z_land)
+            return
+        zl = float(np.array(sup.footstep_frame(_SIDE["left"]))[2, 3])
+        zr = float(np.array(sup.footstep_frame(_SIDE["right"]))[2, 3])
+        self.z_from = self.z_to = (zl + zr) / 2
+        if sup.start:
+            return
+        # The previous support, found through get_support(): PlaCo 0.10.2's get_prev_support()
+        # assigns through a reference into the trajectory's parts and corrupts the trajectory
+        # (the double support it is called from becomes a copy of the single support before it).
+        prev = tr.get_support(t0 - 1e-4)
+        if prev.is_both():
+            return
+        z_st, z_land = _support_heights(prev, sup)
+        self.z_from = z_st - gait.DESCENT * max(0.0, z_st - z_land)
+        self.z_to = (zl + zr) / 2 if sup.end else (zl if str(prev.side()) == "right" else zr)
+
+    def landing(self, side: str) -> np.ndarray:
+        """Where ``side``'s foot lands at the end of this part (the next support's frame), (3,)."""
+        p = self._landing.get(side)
+        if p is None:
+            p = self._landing[side] = np.array(self._tr.get_next_support(self._t, 1).footstep_frame(_SIDE[side]))[:3, 3]
+        return p
+
+
+def _support_heights(sup, nxt) -> tuple[float, float]:
+    """(stance sole height of single support ``sup``, landing height of the swing foot in ``nxt``)."""
+    side = str(sup.side())
+    z_st = float(np.array(sup.footstep_frame(sup.side()))[2, 3])
+    z_land = float(np.array(nxt.footstep_frame(_SIDE[other(side)]))[2, 3])
+    return z_st, z_land
 
 
 def beside(foot: Footstep, spacing: float) -> Footstep:

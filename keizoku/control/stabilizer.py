@@ -98,9 +98,14 @@ class Stabilizer:
         """
         p = self.params
         hl, hw = p.foot_length / 2 - p.zmp_margin, p.foot_width / 2 - p.zmp_margin
-        centers = {s: (float(T[0, 3]), float(T[1, 3])) for s, T in feet.items()}
-        yaws = {s: math.atan2(T[1, 0], T[0, 0]) for s, T in feet.items()}
-        fz = {s: float(wrenches[f"{s}_foot"][2]) for s in feet}
+        # Python floats throughout: numpy scalar indexing costs more than the arithmetic here.
+        centers, yaws, fz, moments = {}, {}, {}, {}
+        for s, T in feet.items():
+            (r00, _, _, x), (r10, _, _, y) = T[:2].tolist()
+            centers[s] = (x, y)
+            yaws[s] = math.atan2(r10, r00)
+            _, _, fz[s], mx, my, _ = wrenches[f"{s}_foot"].tolist()
+            moments[s] = (mx, my)
         contact = [s for s in feet if fz[s] > p.contact_force]
         k = p.k_zmp if p.enabled else 0.0
         p_d = (float(zmp_ref[0]) + k * float(dcm_error[0]), float(zmp_ref[1]) + k * float(dcm_error[1]))
@@ -122,9 +127,8 @@ class Stabilizer:
         offsets = {}
         for s in feet:
             if s in cops and p.enabled:
-                w = wrenches[f"{s}_foot"]
                 m_des = moment_for_cop(cops[s], centers[s], yaws[s], fz[s])
-                self.theta[s] = damping_step(self.theta[s], (float(w[3]), float(w[4])), m_des, p.damping,
+                self.theta[s] = damping_step(self.theta[s], moments[s], m_des, p.damping,
                                              p.return_time, dt, p.max_ankle_offset)
             else:  # in the air: relax so the foot lands flat
                 decay = 1.0 - 5.0 * dt / p.return_time

@@ -17,37 +17,8 @@ import pinocchio as pin
 from keizoku.robot.description import JOINT_NAMES, URDF_PATH
 
 GRAVITY = 9.81
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 CONTACT_FORCE = 50.0  # N: below this a foot is not bearing weight
-
-
-def cross3(a, b) -> np.ndarray:
-    """3-vector cross product (np.cross costs ~10 us on small vectors; this works on floats)."""
-    a0, a1, a2 = (float(x) for x in a)
-    b0, b1, b2 = (float(x) for x in b)
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def tilt_only(R: np.ndarray) -> np.ndarray:
-    """The rotation ``R`` with its yaw removed (roll and pitch kept)."""
-    yaw = math.atan2(R[1, 0], R[0, 0])
-    c, s = math.cos(-yaw), math.sin(-yaw)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ R
-
-
-def zmp_from_wrench(p_sole: np.ndarray, R_sole: np.ndarray, wrench: np.ndarray) -> tuple[np.ndarray, float]:
-    """World ZMP (x, y) of one sole's wrench (``wrench`` in the sole frame, at the sole centre)."""
-    fm = (R_sole @ np.reshape(wrench, (2, 3)).T).T.ravel().tolist()  # force and moment in the world
-    fz = fm[2]
-    px, py = float(p_sole[0]), float(p_sole[1])
-    if fz < 1e-6:
-        return np.array((px, py)), 0.0
-    # CoP where the horizontal moment about the sole point vanishes on the sole plane.
-    return np.array((px - fm[4] / fz, py + fm[3] / fz)), fz
 
 
 @dataclass(frozen=True)
@@ -94,63 +65,112 @@ class StateEstimator:
     def update(self, q_joints: np.ndarray, dq_joints: np.ndarray, imu_quat_xyzw: np.ndarray,
                gyro: np.ndarray, wrenches: dict, T_left_plan: np.ndarray, T_right_plan: np.ndarray,
                R_model_base: np.ndarray, dt: float) -> MeasuredState:
+        # Cost: this runs every tick on 3-vectors, where each numpy call costs more than its
+        # arithmetic; so one Pinocchio pass (positions and velocities: the CoM and sole velocities
+        # are J v without forming J) and the rest in Python floats, numpy only for the outputs.
         m, d = self.model, self.data
         q, v = self.q, self.v
-        q[:3] = 0.0
         q[3:7] = tilt_quaternion(imu_quat_xyzw)
         q[self._qidx] = q_joints
-        v[self._vidx] = dq_joints
-        pin.forwardKinematics(m, d, q)
+        v[self._vidx] = dq_joints  # the base entries stay zero: velocities relative to the pelvis
+        pin.forwardKinematics(m, d, q, v)
         pin.updateFramePlacements(m, d)
-        pin.computeJointJacobians(m, d, q)
-        com_b = pin.centerOfMass(m, d, q, False)
-        Jv_com = pin.jacobianCenterOfMass(m, d, q, False) @ v  # base velocity is zero in v
-        R_tilt = d.oMi[1].rotation
+        pin.centerOfMass(m, d, pin.KinematicLevel.VELOCITY, False)
+        cx, cy, cz = d.com[0].tolist()
+        vcx, vcy, vcz = d.vcom[0].tolist()
+        R_tilt_np = d.oMi[1].rotation
+        Rt = R_tilt_np.tolist()
+        gx, gy, gz = (float(x) for x in gyro)
         # The gyro measures the pelvis rate in its own frame; the FK frame is the pelvis tilted.
-        w_fk = R_tilt @ gyro
-        forces, zmps, coms, vels, yaws = {}, {}, {}, {}, {}
+        wx = Rt[0][0] * gx + Rt[0][1] * gy + Rt[0][2] * gz
+        wy = Rt[1][0] * gx + Rt[1][1] * gy + Rt[1][2] * gz
+        wz = Rt[2][0] * gx + Rt[2][1] * gy + Rt[2][2] * gz
+        per_side = []
         for side, T_plan in (("left", T_left_plan), ("right", T_right_plan)):
             fid = self._foot[side]
             oMf = d.oMf[fid]
-            Rf, pf = oMf.rotation, oMf.translation
+            Rf = oMf.rotation.tolist()
+            px, py, pz = oMf.translation.tolist()
+            fvx, fvy, fvz = pin.getFrameVelocity(m, d, fid, LWA).linear.tolist()
+            (t00, t01, t02, tx), (t10, t11, t12, ty), (_, _, _, tz) = T_plan[:3].tolist()
             # Yaw that puts this foot at its planned yaw; then translate it onto its plan.
-            yaw = math.atan2(T_plan[1, 0], T_plan[0, 0]) - math.atan2(Rf[1, 0], Rf[0, 0])
-            Rz = rot_z(yaw)
-            p_plan = T_plan[:3, 3]
-            coms[side] = Rz @ (com_b - pf) + p_plan
-            Jv_f = pin.getFrameJacobian(m, d, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3] @ v
-            vels[side] = Rz @ (cross3(w_fk, com_b - pf) + Jv_com - Jv_f)
-            yaws[side] = yaw
-            zmps[side], forces[side] = zmp_from_wrench(p_plan, Rz @ Rf, wrenches[f"{side}_foot"])
-        total = forces["left"] + forces["right"]
-        wl = forces["left"] / total if total > CONTACT_FORCE else 0.5
+            yaw = math.atan2(t10, t00) - math.atan2(Rf[1][0], Rf[0][0])
+            c, s_ = math.cos(yaw), math.sin(yaw)
+            dx, dy, dz = cx - px, cy - py, cz - pz
+            com_s = (c * dx - s_ * dy + tx, s_ * dx + c * dy + ty, dz + tz)
+            # c' = w x (c - p_foot) + (J_com - J_foot) q'
+            ux = wy * dz - wz * dy + vcx - fvx
+            uy = wz * dx - wx * dz + vcy - fvy
+            uz = wx * dy - wy * dx + vcz - fvz
+            vel_s = (c * ux - s_ * uy, s_ * ux + c * uy, uz)
+            # The sole's wrench in the world (sole frame Rz @ Rf), and its CoP on the sole plane
+            # (where the horizontal moment about the sole point vanishes).
+            f0, f1, f2, m0, m1, m2 = wrenches[f"{side}_foot"].tolist()
+            fz = Rf[2][0] * f0 + Rf[2][1] * f1 + Rf[2][2] * f2
+            if fz < 1e-6:
+                zmp_s, fz = (tx, ty), 0.0
+            else:
+                ax = Rf[0][0] * m0 + Rf[0][1] * m1 + Rf[0][2] * m2
+                ay = Rf[1][0] * m0 + Rf[1][1] * m1 + Rf[1][2] * m2
+                mx, my = c * ax - s_ * ay, s_ * ax + c * ay
+                zmp_s = (tx - my / fz, ty + mx / fz)
+            per_side.append((fz, com_s, vel_s, zmp_s, yaw, tx, ty, tz))
+        (fl, com_l, vel_l, zmp_l, yaw_l, lx, ly, lz), (fr, com_r, vel_r, zmp_r, yaw_r, rx, ry, rz) = per_side
+        total = fl + fr
+        wl = fl / total if total > CONTACT_FORCE else 0.5
         wr = 1.0 - wl
-        com = wl * coms["left"] + wr * coms["right"]
-        vel = wl * vels["left"] + wr * vels["right"]
-        Rz_base = rot_z(math.atan2(wl * math.sin(yaws["left"]) + wr * math.sin(yaws["right"]),
-                                   wl * math.cos(yaws["left"]) + wr * math.cos(yaws["right"])))
-        R_base = Rz_base @ R_tilt
-        zmp = (wl * zmps["left"] + wr * zmps["right"]) if total > CONTACT_FORCE else com[:2].copy()
+        com = [wl * a + wr * b for a, b in zip(com_l, com_r)]
+        vel = [wl * a + wr * b for a, b in zip(vel_l, vel_r)]
+        yaw_b = math.atan2(wl * math.sin(yaw_l) + wr * math.sin(yaw_r), wl * math.cos(yaw_l) + wr * math.cos(yaw_r))
+        cb, sb = math.cos(yaw_b), math.sin(yaw_b)
+        R_base = [[cb * Rt[0][j] - sb * Rt[1][j] for j in range(3)],
+                  [sb * Rt[0][j] + cb * Rt[1][j] for j in range(3)], list(Rt[2])]
+        if total > CONTACT_FORCE:
+            zmp = (wl * zmp_l[0] + wr * zmp_r[0], wl * zmp_l[1] + wr * zmp_r[1])
+        else:
+            zmp = (com[0], com[1])
         a = dt / (dt + 1.0 / (2 * math.pi * self.cutoff))
-        self._vel = vel if self._vel is None else (1 - a) * self._vel + a * vel
-        dcm = com[:2] + self._vel[:2] / self.omega
-        contact = {"left": forces["left"] > CONTACT_FORCE, "right": forces["right"] > CONTACT_FORCE}
-        tilt = math.acos(max(-1.0, min(1.0, R_tilt[2, 2])))
+        if self._vel is None:
+            self._vel = vel
+        else:
+            self._vel = [(1 - a) * p + a * n for p, n in zip(self._vel, vel)]
+        vf = self._vel
+        dcm = (com[0] + vf[0] / self.omega, com[1] + vf[1] / self.omega)
+        contact = {"left": fl > CONTACT_FORCE, "right": fr > CONTACT_FORCE}
+        tilt = math.acos(max(-1.0, min(1.0, Rt[2][2])))
         # The part of the DCM the joint servos do not command: the whole body rotating about the
         # support (feet rolling on an edge, ankle and contact compliance), seen by the IMU as tilt
         # relative to the commanded model's pelvis tilt, acting on the CoM's lever about the feet.
-        r = com - (wl * T_left_plan[:3, 3] + wr * T_right_plan[:3, 3])
+        r0 = com[0] - (wl * lx + wr * rx)
+        r1 = com[1] - (wl * ly + wr * ry)
+        r2 = com[2] - (wl * lz + wr * rz)
         # Both tilts have their yaw removed, so their difference is about the robot's heading
-        # axes: turn it into the gait frame, where the lever r lives.
-        R_err = R_tilt @ tilt_only(R_model_base).T
-        theta = Rz_base @ np.array((0.5 * (R_err[2, 1] - R_err[1, 2]), 0.5 * (R_err[0, 2] - R_err[2, 0]), 0.0))
-        w_world = R_base @ gyro
-        e_pos = cross3(theta, r)
-        e_vel = cross3((w_world[0], w_world[1], 0.0), r)
-        self._evel = e_vel if self._evel is None else (1 - a) * self._evel + a * e_vel
-        dcm_error = e_pos[:2] + self._evel[:2] / self.omega
-        return MeasuredState(com, self._vel.copy(), dcm, zmp, forces, contact, R_base, tilt,
-                             dcm_error, theta[:2].copy())
+        # axes: turn it into the gait frame, where the lever r lives. R_err = R_tilt @ M.T with
+        # M = tilt_only(R_model_base); only its off-diagonal terms are needed.
+        Rm = R_model_base.tolist()
+        ym = -math.atan2(Rm[1][0], Rm[0][0])
+        cm, sm = math.cos(ym), math.sin(ym)
+        M = ([cm * Rm[0][j] - sm * Rm[1][j] for j in range(3)],
+             [sm * Rm[0][j] + cm * Rm[1][j] for j in range(3)], Rm[2])
+
+        def err(i: int, j: int) -> float:
+            return Rt[i][0] * M[j][0] + Rt[i][1] * M[j][1] + Rt[i][2] * M[j][2]
+
+        ex, ey = 0.5 * (err(2, 1) - err(1, 2)), 0.5 * (err(0, 2) - err(2, 0))
+        th0, th1 = cb * ex - sb * ey, sb * ex + cb * ey  # theta = Rz_base @ (ex, ey, 0)
+        # w_world = R_base @ gyro; e_pos = theta x r; e_vel = (w_world_x, w_world_y, 0) x r
+        wwx = R_base[0][0] * gx + R_base[0][1] * gy + R_base[0][2] * gz
+        wwy = R_base[1][0] * gx + R_base[1][1] * gy + R_base[1][2] * gz
+        e_pos = (th1 * r2, -th0 * r2)
+        e_vel = (wwy * r2, -wwx * r2, wwx * r1 - wwy * r0)
+        if self._evel is None:
+            self._evel = e_vel
+        else:
+            self._evel = tuple((1 - a) * p + a * n for p, n in zip(self._evel, e_vel))
+        ev = self._evel
+        dcm_error = (e_pos[0] + ev[0] / self.omega, e_pos[1] + ev[1] / self.omega)
+        return MeasuredState(np.array(com), np.array(vf), np.array(dcm), np.array(zmp), {"left": fl, "right": fr},
+                             contact, np.array(R_base), tilt, np.array(dcm_error), np.array((th0, th1)))
 
 
 def tilt_quaternion(q_xyzw) -> tuple[float, float, float, float]:

@@ -116,6 +116,7 @@ class WholeBodyController:
         self._qidx = np.array([self.robot.model.joints[self.robot.model.getJointId(n)].idx_q for n in JOINT_NAMES])
         self._lower = np.array([j.lower for j in JOINTS])
         self._upper = np.array([j.upper for j in JOINTS])
+        self._q_lo, self._q_hi = self._lower + 1e-6, self._upper - 1e-6  # references stay inside
 
         frame = io.read()
         self._sync_model_to(frame.q)
@@ -244,7 +245,8 @@ class WholeBodyController:
         if self.state is ControlState.FALLEN:
             return self._publish(now, None, t_start)
         g = self.gait.step(self.dt)
-        R_model = np.array(self.robot.get_T_world_fbase())[:3, :3]
+        T_base = np.array(self.robot.get_T_world_fbase())  # the commanded base before this solve
+        R_model = T_base[:3, :3]
         measured = self.estimator.update(frame.q, frame.dq, frame.imu.orientation, frame.imu.gyro, frame.wrenches,
                                          g.T_left, g.T_right, R_model, self.dt)
         dcm_error = measured.dcm_error
@@ -255,7 +257,7 @@ class WholeBodyController:
 
         com_ref = g.com.copy()
         # Posture changes (crouch/stand) move the CoM height gently while standing.
-        self.com_height += float(np.clip(self._com_height_target - self.com_height, -0.1 * self.dt, 0.1 * self.dt))
+        self.com_height += min(max(self._com_height_target - self.com_height, -0.1 * self.dt), 0.1 * self.dt)
         com_ref[2] += self.com_height - self.params.gait.com_height
         if self.state is ControlState.STARTING:
             a = min(1.0, (now - self._t0) / self.params.start_duration)
@@ -264,7 +266,7 @@ class WholeBodyController:
             if a >= 1.0:
                 self.state = ControlState.STANDING
         self.tasks.update_tasks(g.T_left, g.T_right, com_ref, g.trunk_rotation)
-        self.hands.update(now, np.array(self.robot.get_T_world_fbase()), frame.wrenches, self.dt)
+        self.hands.update(now, T_base, frame.wrenches, self.dt)
         if self.gaze_task is not None:
             cam = np.array(self.robot.get_T_world_frame("head_camera"))[:3, 3]
             d = self._gaze_point - cam
@@ -287,7 +289,7 @@ class WholeBodyController:
                 q_ref[i_pitch] += pitch
         if self.limiter is not None and self.torque_limits is not None:
             q_ref = self.limiter.update(q_ref, frame.tau, self.torque_limits, self.dt)
-        q_ref = np.clip(q_ref, self._lower + 1e-6, self._upper - 1e-6)
+        q_ref = np.minimum(np.maximum(q_ref, self._q_lo), self._q_hi)  # np.clip's wrappers cost more
         self.io.write(JointCommand(q_ref=q_ref, hand_close=dict(self._hand_close)))
         if self.gait.walking:
             self.state = ControlState.WALKING
@@ -329,7 +331,7 @@ class WholeBodyController:
         """A fall: the pelvis tilted past the limit, or the capture point stayed outside the
         recoverable band for ``fall_dcm_time`` (a landing jolt spikes it for a few ticks)."""
         reason = None
-        err = float(np.linalg.norm(dcm_error))
+        err = math.hypot(float(dcm_error[0]), float(dcm_error[1]))
         self._dcm_out_time = self._dcm_out_time + self.dt if err > self.params.fall_dcm_error else 0.0
         if m.tilt > self.params.fall_tilt:
             reason = f"pelvis tilted {math.degrees(m.tilt):.0f} deg (limit {math.degrees(self.params.fall_tilt):.0f})"
