@@ -19,7 +19,7 @@ from keizoku.benchmarks.thermal_limit import limiter_experiment
 @pytest.mark.slow
 def test_limiter_keeps_a_held_squeeze_below_t_max():
     r = limiter_experiment(seed=0)
-    on, off = r["with_limiter"], r["without_limiter"]
+    on = r["with_limiter"]
     # Without the limiter the squeeze is held at full torque until the hottest winding passes T_max
     # (in this run it goes on to the drive's own 150 degC cut-off, which servos the shoulder off).
     assert r["peak_torque_nm_without"] > 1.4 * r["continuous_torque_nm"]

@@ -20,8 +20,9 @@ behaviour, a task that goes on at a lower force instead of a motor that cuts out
 identified first on this plant's *winding* temperature by the thesis's heating/cooling fits
 (Eqs. 3.5-3.10; JAXON's drives estimate winding temperature in hardware). The estimator defaults in
 ``keizoku/robot/thermal_params.yaml`` are the thesis's STARO-derived figures, not this plant's: for
-the arm drives their continuous torque (145 N m) heats this plant's winding past its 150 °C cut-off,
-so a limiter fed by them cannot keep the winding under T_max (see the report in the issue note).
+the arm drives their continuous torque (145 N m) heats this plant's winding past its 150 °C cut-off
+(an ideal limiter fed by them, on the plant alone: estimate 99.7 °C, winding tripped at 150 °C; fed
+by the winding-identified estimator: winding 98.5 °C at most over 30 minutes).
 
 **Shortened thermal time.** The plant and the estimator run ``time_scale`` times faster than the
 physics (60: one sim second heats like a minute); the limiter's torque loop (τ_c = 0.1 s) runs on
