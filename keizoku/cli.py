@@ -103,6 +103,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     logging.getLogger("keizoku").setLevel(logging.INFO)
     runner = Runner(args.mission, scene=args.scene, seed=args.seed, style=args.style, realtime=args.realtime,
                     record=args.record, resume=args.resume, sensors=not args.no_sensors,
+                    checkpoint=args.checkpoint, checkpoint_period=args.checkpoint_period,
                     max_seconds=args.max_seconds)
     progress = ProgressLine(sys.stdout)
     try:
@@ -212,6 +213,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="FILE.rrd", help="write a Rerun recording")
     p.add_argument("--summary", metavar="FILE.json", help="write the summary as JSON")
     p.add_argument("--resume", metavar="DIR", help="resume the world model from a checkpoint directory")
+    p.add_argument("--checkpoint", metavar="DIR",
+                   help="write world-model checkpoints there (default with --resume: the resume directory)")
+    p.add_argument("--checkpoint-period", type=_positive(float), default=5.0, metavar="S",
+                   help="sim seconds between checkpoints (default 5)")
     p.add_argument("--max-seconds", type=_positive(float), default=None, metavar="T",
                    help="stop the mission after T sim seconds (default: the mission's)")
     p.add_argument("--no-sensors", action="store_true", help="no lidar and camera (faster; nothing uses them yet)")

@@ -90,7 +90,7 @@ class MissionRecorder:
         self._next_pose = 0.0
         self._next_trajectory = 0.0
         self._next_map = 0.0
-        self._map_stamp: float | None = None
+        self._map_version = -1
         self._targets_version = -1
         self._targets_logged: set[str] = set()
         self._odom_logged: np.ndarray | None = None
@@ -228,10 +228,11 @@ class MissionRecorder:
         self._targets_logged = set(targets)
 
     def _log_map(self, snap: Any) -> None:
-        m = snap.value("map")
-        if m is None or not hasattr(m, "points") or (self._map_stamp is not None and m.stamp == self._map_stamp):
+        entry = snap.get("map")  # by version: a map's stamp does not move back after a resume
+        if entry is None or entry.version == self._map_version or not hasattr(entry.value, "points"):
             return
-        self._map_stamp = m.stamp
+        self._map_version = entry.version
+        m = entry.value
         pts = np.asarray(m.points())
         if len(pts):
             stride = max(1, -(-len(pts) // MAX_CLOUD_POINTS))

@@ -131,13 +131,18 @@ class Runner:
         localization: ``fused`` (the default estimators above) or ``gait``: no localization
             estimator, so skills plan on the gait generator's odometry alone (the thesis's
             feed-forward baseline, ch. 6 §3.2).
+        checkpoint: write world-model checkpoints into this directory every
+            ``checkpoint_period`` sim seconds and at the end (default: the ``resume`` directory
+            when resuming, so a resumed run keeps checkpointing; else none).
+        checkpoint_period: sim seconds between checkpoints.
     """
 
     def __init__(self, mission: str | Path | Mission, scene: str | None = None, seed: int = 0,
                  style: str | Style = "during", realtime: bool = False, record: str | Path | None = None,
                  resume: str | Path | None = None, backend: RobotIO | None = None, *, sensors: bool = True,
                  max_seconds: float | None = None, skills: SkillRegistry | None = None,
-                 default_estimators: bool = True, localization: str = "fused"):
+                 default_estimators: bool = True, localization: str = "fused",
+                 checkpoint: str | Path | None = None, checkpoint_period: float = 5.0):
         if localization not in ("fused", "gait"):
             raise RunnerError(f"unknown localization {localization!r}; use fused or gait")
         self.localization = localization
@@ -189,6 +194,12 @@ class Runner:
             self._restore(self._checkpoint)
         if default_estimators:
             self._add_default_estimators(with_sensors=built_backend and sensors)
+        self.checkpointer = None
+        if checkpoint or resume:
+            from keizoku.world_model.checkpoint import Checkpointer
+
+            self.checkpointer = Checkpointer(checkpoint or resume, period=checkpoint_period)
+        self._checkpoint_failed = False
         self.worker = Worker() if self.realtime else None
         self.pacer = Pacer() if self.realtime else None
         self._wall0 = time.perf_counter()
@@ -267,6 +278,8 @@ class Runner:
                 else:
                     est.update(frame, status, self.world)
         self.arbiter.poll()
+        if self.checkpointer is not None:
+            self._save_checkpoint(now)
 
         if self.phase is RunPhase.STARTING:
             if self.controller.state is ControlState.FALLEN:
@@ -334,7 +347,25 @@ class Runner:
         for fn in self.on_tree_tick:
             fn(self)
 
+    def _save_checkpoint(self, now: float, force: bool = False) -> None:
+        """Checkpoint the world model and the estimators (``keizoku.world_model.checkpoint``); a
+        failure (disk full) is logged once and the run goes on."""
+        from keizoku.world_model.checkpoint import CheckpointError
+
+        ests = [e for e, _ in self.estimators]
+        try:
+            if force:
+                self.checkpointer.save(self.world, ests, now)
+            else:
+                self.checkpointer.maybe_save(self.world, ests, now)
+        except CheckpointError as exc:
+            if not self._checkpoint_failed:
+                log.warning("t=%.2f checkpoint not written: %s", now, exc)
+            self._checkpoint_failed = True
+
     def _finish(self) -> None:
+        if self.checkpointer is not None:
+            self._save_checkpoint(self.now, force=True)
         self.phase = RunPhase.DONE
         self._wall_end = time.perf_counter()
         if self.worker is not None:

@@ -226,6 +226,10 @@ class MapBuilder(Estimator):
         corr = world.value("odom_correction")
         if corr is not None:
             T = invert_transform(np.asarray(corr, dtype=float)) @ T
+        if entry.stamp < self.poses.newest:
+            # The clock went back (a new backend after a resume: the restored entry carries the
+            # old run's stamp): start the history afresh instead of refusing every new pose.
+            self.poses.clear()
         self.add_pose(entry.stamp, T)
 
     def _place_ready(self, now: float, carried: CarriedObject | None) -> None:

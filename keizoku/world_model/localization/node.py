@@ -37,7 +37,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from types import MappingProxyType
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -163,6 +163,40 @@ class Timing:
         """The rest: per-tick gait integration, camera FK, world-model writes."""
         return (self.total_seconds - self.pf_seconds - sum(self.vo_seconds) - self.lidar_seconds
                 - sum(self.slam_seconds))
+
+
+class PoseSources(Mapping):
+    """The value of world ``pose_sources``: source name -> ``PoseEstimate``, read-only.
+
+    A plain class rather than ``types.MappingProxyType`` because checkpoints pickle the world
+    model and a mapping proxy does not pickle.
+    """
+
+    __slots__ = ("_d",)
+
+    def __init__(self, sources: Mapping[str, PoseEstimate]):
+        object.__setattr__(self, "_d", dict(sources))
+
+    def __getitem__(self, key: str) -> PoseEstimate:
+        return self._d[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._d)
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("pose sources are read-only")
+
+    def __getstate__(self) -> dict:
+        return self._d
+
+    def __setstate__(self, state: dict) -> None:
+        object.__setattr__(self, "_d", dict(state))
+
+    def __repr__(self) -> str:
+        return f"PoseSources({', '.join(self._d)})"
 
 
 def _estimate(mean, cov, mode, source, stamp) -> PoseEstimate:
@@ -409,7 +443,7 @@ class LocalizationNode(Estimator):
             est["pf_slam"] = _estimate(m, S, mode, "pf_slam", t)
             world.write("odom_correction", T, t)
         self.sources = est
-        world.write("pose_sources", MappingProxyType(dict(est)), t)
+        world.write("pose_sources", PoseSources(est), t)
         world.write("pose", est["pf_slam"] if "pf_slam" in est else est["pf"], t)
 
     # --- checkpoints ----------------------------------------------------------------------------
