@@ -158,25 +158,32 @@ class TreeTicker:
 
     def failure_reason(self) -> str | None:
         """Why the root failed: the deepest reason along the chain of failed nodes."""
-        node = self.root
-        if node.status is not Status.FAILURE:
-            return None
-        reason = None
-        while node is not None and node.status is Status.FAILURE:
-            r = reason_of(node)
-            if r:
-                reason = f"{node.name}: {r}"
-            nxt = None
-            if isinstance(node, py_trees.decorators.Decorator):
-                nxt = node.decorated
-            elif isinstance(node, py_trees.composites.Composite):
-                cc = node.current_child
-                if cc is not None and cc.status is Status.FAILURE:
-                    nxt = cc
-                else:
-                    nxt = next((c for c in node.children if c.status is Status.FAILURE), None)
-            node = nxt if nxt is not None and nxt.status is Status.FAILURE else None
-        return reason or f"{self.root.name} failed"
+        return failure_reason(self.root)
+
+
+def failure_reason(root: py_trees.behaviour.Behaviour) -> str | None:
+    """Why ``root`` failed: the deepest reason along its chain of failed nodes (None: not failed)."""
+    node = root
+    if node.status is not Status.FAILURE:
+        return None
+    reason = None
+    while node is not None and node.status is Status.FAILURE:
+        r = reason_of(node)
+        if r:
+            reason = f"{node.name}: {r}"
+        nxt = None
+        if isinstance(node, py_trees.decorators.Decorator):
+            nxt = node.decorated
+        elif isinstance(node, py_trees.composites.Composite):
+            cc = node.current_child
+            if cc is not None and cc.status is Status.FAILURE:
+                nxt = cc
+            else:
+                nxt = next((c for c in node.children if c.status is Status.FAILURE), None)
+        node = nxt if nxt is not None and nxt.status is Status.FAILURE else None
+    return reason or f"{root.name} failed"
+
+
 
 
 def _is_ancestor(node, other) -> bool:

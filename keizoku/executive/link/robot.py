@@ -1,0 +1,199 @@
+"""The robot's end of the operator link: the executive under a supervisor, served over Zenoh.
+
+:class:`RobotLink` runs a :class:`~keizoku.executive.runner.Runner` whose tree is a
+:class:`~keizoku.executive.teleop.supervisor.Supervisor`'s root, and between control ticks:
+
+* takes command envelopes from the ``cmd`` key (a Zenoh callback thread): each is checked
+  against the narrowband budget it arrived on, verified (key, sequence, age, size: anything
+  refused is answered with its reason and never reaches the executive) and queued for the
+  supervisor, which handles it at the next executive tick;
+* sends one telemetry frame every 0.1 s of wall time within the 9600 bit/s budget: the state
+  preview at 10 Hz, changed command states at 5 Hz (and at once for stop), joints, torques and
+  temperatures at 1 Hz, the pending proposal at 1 Hz; a frame that does not fit waits and the
+  state preview is replaced by a newer one;
+* treats ``LINK_TIMEOUT_S`` without a valid envelope (commands or the operator's 1 Hz
+  heartbeat) as a lost link: the supervisor pauses (the robot finishes its step and stands) and
+  waits for ``resume``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from keizoku.executive.link import telemetry as tm
+from keizoku.executive.link.channel import Broadband, Narrowband
+from keizoku.executive.link.envelope import EnvelopeRejected, EnvelopeVerifier
+from keizoku.executive.link.transport import keys, open_session, subscribe
+from keizoku.executive.teleop.supervisor import Supervisor
+
+log = logging.getLogger("keizoku.link")
+
+FRAME_PERIOD_S = 0.1
+STATUS_PERIOD_S = 0.2
+JOINTS_PERIOD_S = 1.0
+PROPOSAL_PERIOD_S = 1.0
+LINK_TIMEOUT_S = 3.0
+HEARTBEAT = ""  # an empty signed command: the operator is there
+
+
+class RobotLink:
+    """Serve ``supervisor`` over a Zenoh endpoint while stepping ``runner``.
+
+    Args:
+        runner: a Runner built from ``supervisor.build_mission()``.
+        supervisor: the supervisor.
+        key: the deployment key.
+        listen: the endpoint to listen on.
+        robot: the robot's name in the key expressions.
+        broadband: the burst model of the broadband channel.
+    """
+
+    def __init__(self, runner: Any, supervisor: Supervisor, key: bytes, listen: str, robot: str = "robot",
+                 broadband: Broadband | None = None):
+        self.runner, self.supervisor = runner, supervisor
+        self.verifier = EnvelopeVerifier(key)
+        self.uplink = Narrowband()  # operator -> robot
+        self.downlink = Narrowband()  # robot -> operator
+        self.broadband = broadband or Broadband(start=time.time())
+        self.keys = keys(robot)
+        self.session = open_session(listen=listen)
+        self.pub = self.session.declare_publisher(self.keys["nb"])
+        self._sub = subscribe(self.session, self.keys["cmd"], self._on_envelope)
+        self._lock = threading.Lock()
+        self._replies: list[tuple[int, str]] = []  # refusals to report (id, reason)
+        self.last_valid = time.time()
+        self.heard_from_operator = False
+        self._t_frame = self._t_status = self._t_joints = self._t_proposal = 0.0
+        self.refused: list[str] = []
+        self.frames_sent = 0
+
+    # --- uplink ---------------------------------------------------------------------------------------
+    def _on_envelope(self, data: bytes) -> None:
+        now = time.time()
+        if not self.uplink.try_send(len(data), now):
+            self.refused.append("over the narrowband budget")
+            return  # the channel itself would not have carried it
+        try:
+            v = self.verifier.verify(data, now)
+        except EnvelopeRejected as exc:
+            self.refused.append(exc.reason)
+            log.warning("refused a command envelope: %s", exc.reason)
+            with self._lock:
+                self._replies.append((exc.seq if exc.seq is not None else 0, exc.reason))
+            return
+        self.last_valid = now
+        self.heard_from_operator = True
+        if self.supervisor.link_lost:
+            self.supervisor.set_link_lost(False)
+        if v.text == HEARTBEAT:
+            return
+        self.supervisor.submit(v.seq, v.text)
+
+    # --- downlink -------------------------------------------------------------------------------------
+    def _state(self) -> tm.StatePreview:
+        from keizoku.executive.summary import estimated_pose
+
+        r, sup = self.runner, self.supervisor
+        pose = estimated_pose(r.world, r.controller) or (float("nan"),) * 3
+        ctrl = sup.context.skill_context.controller if sup.context else None
+        flags = set()
+        if ctrl is not None:
+            if ctrl.walking:
+                flags.add("walking")
+            if ctrl.fallen:
+                flags.add("fallen")
+            if ctrl.at_rest():
+                flags.add("at_rest")
+        if sup.paused:
+            flags.add("paused")
+        if sup._stops:
+            flags.add("stopped")
+        if sup.proposal is not None:
+            flags.add("waiting")
+        status = r.status
+        z = float(status.target_base_pose[2, 3]) if status is not None and hasattr(status, "target_base_pose") else 0.0
+        return tm.StatePreview(t=r.now, x=pose[0], y=pose[1], z=z, yaw=pose[2],
+                               controller=ctrl.state if ctrl is not None else "unknown",
+                               support=ctrl.support if ctrl is not None else "both",
+                               autonomy=sup.autonomy.name.lower(), flags=frozenset(flags),
+                               command_id=sup.running_command())
+
+    def _joints(self) -> tm.JointsSample | None:
+        w = self.runner.world
+        js = w.value("joint_state")
+        if js is None:
+            return None
+        temp = w.value("joint_temperature")
+        T = np.asarray(getattr(temp, "temperature", np.zeros_like(js.q)), dtype=float)
+        return tm.JointsSample(self.runner.now, np.asarray(js.q), np.asarray(js.tau), T)
+
+    def publish(self, now: float | None = None, force: bool = False) -> None:
+        now = time.time() if now is None else now
+        if now - self._t_frame < FRAME_PERIOD_S and not force:
+            return
+        self._t_frame = now
+        items: list[tuple[tm.Item, bytes]] = []
+        with self._lock:
+            replies, self._replies = self._replies, []
+        changed = self.supervisor.book.changed
+        urgent = any(self.supervisor.book.records.get(c) and self.supervisor.book.records[c].text == "stop"
+                     for c in changed)
+        if replies or urgent or force or now - self._t_status >= STATUS_PERIOD_S:
+            self._t_status = now
+            for rec in self.supervisor.book.take_changed():
+                items.append((tm.Item.STATUS, tm.CommandStatus(rec.id, rec.state.value, rec.reason).pack()))
+            for cid, reason in replies:
+                items.append((tm.Item.REFUSAL, tm.Refusal(cid, reason).pack()))
+        items.insert(0, (tm.Item.STATE, self._state().pack()))
+        if now - self._t_joints >= JOINTS_PERIOD_S and (j := self._joints()) is not None:
+            self._t_joints = now
+            items.append((tm.Item.JOINTS, j.pack()))
+        p = self.supervisor.proposal
+        if p is not None and now - self._t_proposal >= PROPOSAL_PERIOD_S:
+            self._t_proposal = now
+            items.append((tm.Item.PROPOSAL, tm.Proposal(p.id, p.text, p.footsteps[:36]).pack()))
+        frame = tm.pack_frame(items)
+        while not self.downlink.try_send(len(frame), now):
+            # over budget: keep the command states, drop the rest of this frame
+            items = [it for it in items if it[0] in (tm.Item.STATUS, tm.Item.REFUSAL)]
+            if not items:
+                return
+            frame = tm.pack_frame(items)
+            if not self.downlink.can_send(len(frame), now):
+                with self._lock:  # report them with the next frame
+                    for kind, payload in items:
+                        if kind is tm.Item.STATUS:
+                            self.supervisor.book.changed.append(tm.CommandStatus.unpack(payload).id)
+                        else:
+                            r = tm.Refusal.unpack(payload)
+                            self._replies.append((r.seq, r.reason))
+                return
+        self.pub.put(frame)
+        self.frames_sent += 1
+
+    # --- the loop -------------------------------------------------------------------------------------
+    def step(self) -> None:
+        self.runner.step()
+        now = time.time()
+        if self.heard_from_operator and now - self.last_valid > LINK_TIMEOUT_S and not self.supervisor.link_lost:
+            self.supervisor.set_link_lost(True)
+        self.publish(now)
+
+    def run(self, until: float | None = None) -> Any:
+        while not self.runner.done and (until is None or self.runner.now < until):
+            self.step()
+        self.publish(force=True)
+        time.sleep(0.3)  # let the last frame (the final command states) leave before the session closes
+        return self.runner.summary()
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+            self.pub.undeclare()
+        finally:
+            self.session.close()
