@@ -206,6 +206,25 @@ class WholeBodyController:
     def release(self, side: str) -> None:
         self._hand_close[side] = False
 
+    def measured_palm_pose(self, side: str) -> np.ndarray:
+        """The palm pose (4x4, gait frame) the *measured* joints give, anchored at the soles.
+
+        Forward kinematics of the encoders (the state estimator's Pinocchio model, updated every
+        tick) from each sole in contact, taken where the gait planned it (as the state estimator
+        takes its feet), to ``side``'s palm; the positions averaged over the feet. Where the hand
+        really is, body compliance included (e.g. how far a rim it holds has really turned),
+        which the commanded model's palm (``palm pose``) does not show.
+        """
+        m, d = self.estimator.model, self.estimator.data
+        palm = d.oMf[m.getFrameId(f"{side}_palm")]
+        measured = self.status.measured if self.status is not None else None
+        feet = [f for f in self.gait.standing_feet()
+                if measured is None or measured.contact.get(f.side, True)] or list(self.gait.standing_feet())
+        poses = [f.matrix @ (d.oMf[m.getFrameId(f"{f.side}_foot")].inverse() * palm).homogeneous for f in feet]
+        T = np.array(poses[0])
+        T[:3, 3] = np.mean([P[:3, 3] for P in poses], axis=0)
+        return T
+
     def look_at(self, point: np.ndarray | None) -> None:
         """Point the head camera at ``point`` (gait frame); None returns the head to rest."""
         if point is None:

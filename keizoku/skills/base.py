@@ -481,6 +481,12 @@ class ControllerHandle:
         """The hand's last motion has reached its end time."""
         return bool(self._c.hands.done(side, self._c.io.time))
 
+    def measured_palm_pose(self, side: str) -> np.ndarray:
+        """The palm pose (4x4, gait frame) from the measured joints (encoders), anchored at the soles:
+        where the hand really is, e.g. how far a held rim has turned (``palm_pose`` is the command)."""
+        with self._lock:
+            return np.array(self._c.measured_palm_pose(side))
+
     def at_rest(self) -> bool:
         """Not walking and standing (or fallen: nothing more will move)."""
         return not self.walking and self.state in ("standing", "fallen")

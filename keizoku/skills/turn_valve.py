@@ -1,0 +1,555 @@
+"""``turn_valve``: grasp a valve wheel's rim with one hand and turn it, regrasping, ``turns`` times.
+
+The thesis's valve task (``thesis/ch6.md`` §3.2-3.4) on the crank-turning scheme of ch. 5 §3: the
+hand holds the rim and its target steps along the rim's arc about the wheel axis at a bounded
+rate (Eq. 5.2), with the hand's impedance on (Eq. 5.3) so the contact absorbs the model error; the
+angle turned is measured from the hand (Eq. 5.1, with atan2 and unwrapping). One hand covers a
+120 deg stroke of the rim, so a full turn is three strokes with a release, a return along the
+arc at the stand-off and a regrasp between them.
+
+What the skill knows and where from
+-----------------------------------
+* The valve's **pose** comes from the world model's target (default ``"valve"``: origin at the
+  wheel centre, x = the wheel axis pointing into the wall, z up; map frame), converted to the
+  controller's gait frame through ``SkillContext.gait_from_map``. Never from the simulator.
+* The valve's **object model** (:class:`ValveModel`) mirrors the scene's ``parts.add_valve``: rim
+  centre line radius 0.20 m, tube radius 0.013 m, and grip marks on the rim's front surface every
+  30 deg from the top at wheel angle 0 (the scene's grasp sites; a palm frame closes on the rim
+  only within 2 cm and 10 deg of one). The wheel is rotationally symmetric, so its phase is not
+  recognised: the skill starts from the model's phase and tracks the wheel angle itself from the
+  measured hand motion, and every grasp goes to the grip mark nearest the stroke's start.
+* The **turn count** is the sum of the angles the measured palm (encoders' forward kinematics,
+  ``ControllerHandle.measured_palm_pose``) swept about the wheel axis while the hand reported
+  ``holding`` and the wrist F/T felt the rim resist (its moment about the axis against the
+  motion). Nothing from the simulator.
+
+Sequence: check the stance (a small corrective walk if it is off), crouch (the low wheels of the
+scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range), reach the pre-grasp
+stand-off and approach along the wheel axis (``manipulation.ReachGrasp``: close, tug test),
+turn, release, retract, return, regrasp ... until ``turns`` full turns are measured; then release,
+retract, stand up. A missed grasp is retried once from a fresh recognition (the target re-read),
+then the skill fails with the reason.
+
+The stance the skill wants is :func:`valve_stance` (:class:`ValveStance` is the same as an
+executive stance planner): 0.55 m back from the wheel centre along its axis and 0.10 m toward the
+working hand's side.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from keizoku.control.footsteps import footsteps_towards
+from keizoku.skills.base import (
+    Category, Parameter, Phase, Skill, SkillBehaviour, Status, controller_ready, upright, wrap_angle)
+from keizoku.skills.manipulation import (
+    AngleTracker, GraspParams, ReachGrasp, angle_about_axis, arc_path, fit_circle, frame_from_axes,
+    moment_about_axis, rotate_about_axis, sensor_position, standoff)
+from keizoku.skills.walk import stance_of
+from keizoku.world_model.types import pose6_to_matrix
+
+# --- the valve's object model (mirrors keizoku/sim/scenes/parts.py add_valve) -----------------------
+VALVE_RADIUS = 0.20  # m, rim centre line
+VALVE_TUBE = 0.013  # m, rim tube radius
+GRIP_PITCH = math.radians(30.0)  # grip marks on the rim's front surface, from the top at wheel angle 0
+
+# --- the stance and the strokes ------------------------------------------------------------------
+STANCE_DISTANCE = 0.55  # m from the wheel centre back along its axis
+STANCE_LATERAL = 0.10  # m toward the working hand's side
+STANCE_TOLERANCE = (0.04, math.radians(3.0))  # closer than this: no corrective walk
+MAX_CORRECTION = (0.6, math.radians(30.0))  # farther than this: not at the valve, fail
+# Rim angles (target frame, from the top toward the robot's left = counter-clockwise as the robot
+# sees the wheel) that one hand's stroke spans: the right hand works the right half of the rim.
+STROKE_RANGE = {"right": (math.radians(-150.0), math.radians(-30.0)),
+                "left": (math.radians(30.0), math.radians(150.0))}
+STROKE_RATE = math.radians(60.0)  # rad/s, omega_max of Eq. 5.2 (0.21 m/s at the rim)
+LAG_GUESS = math.radians(3.0)  # the first stroke's expected shortfall (impedance yield, friction)
+TURN_MARGIN = math.radians(5.0)  # aim this far past the requested angle (the count is good to ~2 deg)
+FINAL_OVERRUN = math.radians(20.0)  # the last stroke may run this far past the range's end
+MIN_RESIST_MOMENT = 0.5  # N m against the motion: the rim was carried (the model's friction is ~3)
+MIN_FOLLOW = 0.3  # the wheel turned at least this share of the commanded stroke
+FIT_MAX_RMS = 0.003  # m: a rim-circle fit of the held palm this good refines the wheel centre ...
+FIT_MAX_SHIFT = 0.03  # m: ... if it moves the centre less than this from the recognition
+FIT_MIN_SAMPLES = 8
+CROUCH_S = 2.2  # s for the "crouch" posture (CoM down 0.18 m at 0.1 m/s)
+STAND_S = 2.0
+RELEASE_S = 0.25
+RETRACT_S = 0.6
+FINAL_STANDOFF = 0.15  # m: last retract before the arm goes back to rest
+
+
+@dataclass(frozen=True)
+class ValveModel:
+    """The valve wheel as the skill knows it (see the module docstring)."""
+
+    radius: float = VALVE_RADIUS
+    tube: float = VALVE_TUBE
+    grip_pitch: float = GRIP_PITCH
+
+    @staticmethod
+    def frame(T_valve: np.ndarray) -> np.ndarray:
+        """The valve frame with its roll about the axis dropped: x = axis into the wall, z up.
+
+        The wheel is symmetric about its axis, so a recogniser's roll carries no information;
+        rebuilding z from the vertical keeps the rim angles referenced to the top.
+        """
+        T = np.asarray(T_valve, dtype=float)
+        axis = T[:3, 0]
+        if abs(axis[2]) > math.sin(math.radians(30.0)):
+            raise ValueError(f"the valve axis is {math.degrees(math.asin(min(1.0, abs(axis[2])))):.0f} deg "
+                             "from horizontal; this skill turns wall valves")
+        # frame_from_axes keeps its z exactly: build z = axis, x = up, then relabel (x, y, z) as
+        # (z, -y, x) of that frame: x = the axis, z = the vertical made orthogonal to it.
+        F = frame_from_axes((0.0, 0.0, 1.0), axis, T[:3, 3])
+        out = np.eye(4)
+        out[:3, 0], out[:3, 1], out[:3, 2], out[:3, 3] = F[:3, 2], -F[:3, 1], F[:3, 0], T[:3, 3]
+        return out
+
+    def grip_frame(self, T_valve: np.ndarray, alpha: float) -> np.ndarray:
+        """Palm frame at rim angle ``alpha``: on the rim's front surface, palm normal into the wall,
+        fingers radially outward (the scene's grasp-site convention)."""
+        T = np.asarray(T_valve)
+        radial = math.cos(alpha) * T[:3, 2] + math.sin(alpha) * T[:3, 1]
+        into = T[:3, 0]
+        return frame_from_axes(radial, into, T[:3, 3] + self.radius * radial - self.tube * into)
+
+    def nearest_grip(self, wheel_angle: float, near: float) -> float:
+        """The grip mark's rim angle nearest ``near`` when the wheel has turned ``wheel_angle``."""
+        k = round((near - wheel_angle) / self.grip_pitch)
+        return wheel_angle + k * self.grip_pitch
+
+
+def valve_stance(target_pose: Any, hand: str = "right") -> tuple[float, float, float]:
+    """The stance (x, y, yaw; the target's frame, usually map) for turning a valve with ``hand``.
+
+    ``target_pose``: (x, y, yaw) or (x, y, z, roll, pitch, yaw) of the valve target, or anything
+    with such a ``pose``.
+    """
+    pose = getattr(target_pose, "pose", target_pose)
+    pose = tuple(float(v) for v in pose)
+    x, y, yaw = (pose[0], pose[1], pose[2]) if len(pose) == 3 else (pose[0], pose[1], pose[5])
+    side = -1.0 if hand == "right" else 1.0
+    lat = side * STANCE_LATERAL
+    return (x - STANCE_DISTANCE * math.cos(yaw) - lat * math.sin(yaw),
+            y - STANCE_DISTANCE * math.sin(yaw) + lat * math.cos(yaw), yaw)
+
+
+@dataclass
+class ValveStance:
+    """A stance planner for the executive's approach (``planner=``): :func:`valve_stance`."""
+
+    hand: str = "right"
+
+    def __call__(self, recognition: Any) -> tuple[float, float, float]:
+        return valve_stance(recognition, self.hand)
+
+
+def _planar(T: np.ndarray) -> tuple[float, float, float]:
+    return float(T[0, 3]), float(T[1, 3]), math.atan2(T[1, 0], T[0, 0])
+
+
+class TurnValveBehaviour(SkillBehaviour):
+    """The turn-valve state machine (see the module docstring); one ``phase`` at a time."""
+
+    model = ValveModel()
+
+    def initialise(self) -> None:
+        super().initialise()
+        self.stage = "idle"
+        self.turned = 0.0  # rad, signed in the requested direction's sense (>= 0 when it works)
+        self.wheel_angle = 0.0  # rad, CCW as the robot sees it: the skill's own estimate
+        self.strokes: list[dict] = []
+        self.misses: list[str] = []
+        self.retries = 0
+        self.walks = 0
+        self._t = 0.0
+        self._grasp: ReachGrasp | None = None
+        self._T_valve: np.ndarray | None = None
+        self._alpha = 0.0
+        self._stroke_cmd = 0.0
+        self._lag = LAG_GUESS
+        self._tracker = AngleTracker()
+        self._a0 = 0.0
+        self._last_held = 0.0
+        self._moments: list[float] = []
+        self._slipped = False
+        self._deadline = math.inf
+        self._samples: list[np.ndarray] = []
+        self._T_recognised: np.ndarray | None = None
+        self._fit_offset: np.ndarray | None = None
+        self.centre_fits: list[dict] = []
+
+    # --- helpers ---------------------------------------------------------------------------------
+    @property
+    def side(self) -> str:
+        return self.params["hand"]
+
+    @property
+    def sign(self) -> float:
+        """+1 for counter-clockwise (as the robot sees the wheel), -1 for clockwise."""
+        return 1.0 if self.params["direction"] == "ccw" else -1.0
+
+    @property
+    def goal(self) -> float:
+        return 2 * math.pi * self.params["turns"]
+
+    def _enter(self, stage: str) -> None:
+        self.stage = stage
+        self._t = self.now
+        self.feedback_message = f"{stage}: turned {math.degrees(self.turned):.0f} of {math.degrees(self.goal):.0f} deg"
+
+    def _since(self) -> float:
+        return self.now - self._t
+
+    def _locate(self) -> str | None:
+        """Read the valve target (a fresh recognition) into the gait frame; the reason if it cannot."""
+        snap = self.context.snapshot()
+        entry = snap.get("targets")
+        targets = entry.value if entry is not None else None
+        tid = self.params["target"]
+        if not targets or tid not in targets:
+            return f"no {tid!r} target in the world model (recognise the valve first)"
+        target = targets[tid]
+        pose = getattr(target, "pose", target)
+        try:
+            T_map = pose6_to_matrix(np.asarray(pose, dtype=float))
+            T = self.model.frame(self.context.gait_from_map(snap) @ T_map)
+        except (ValueError, IndexError, TypeError) as exc:
+            return f"target {tid!r}: {exc}"
+        previous, self._T_recognised = self._T_recognised, T.copy()
+        if self._fit_offset is not None and previous is not None \
+                and np.linalg.norm(T[:3, 3] - previous[:3, 3]) < 0.02:
+            T[:3, 3] += self._fit_offset  # the same wheel: keep what the hand learnt of its centre
+        else:
+            self._fit_offset = None
+        self._T_valve = T
+        return None
+
+    def _stance_error(self) -> tuple[float, float, tuple[float, float, float]]:
+        x, y, yaw = _planar(self._T_valve)
+        goal = valve_stance((x, y, yaw), self.side)
+        sx, sy, syaw = stance_of(*self.controller.standing_feet())
+        return math.hypot(goal[0] - sx, goal[1] - sy), abs(wrap_angle(goal[2] - syaw)), goal
+
+    @property
+    def _centre(self) -> np.ndarray:
+        return self._T_valve[:3, 3]
+
+    @property
+    def _axis(self) -> np.ndarray:
+        """The wheel axis toward the robot: a positive angle about it is counter-clockwise as seen."""
+        return -self._T_valve[:3, 0]
+
+    def _measured_angle(self) -> float:
+        p = self.controller.measured_palm_pose(self.side)[:3, 3]
+        return self._tracker.update(angle_about_axis(p, self._centre, self._axis, self._T_valve[:3, 2]))
+
+    def _start_alpha(self) -> float:
+        lo, hi = STROKE_RANGE[self.side]
+        return self.model.nearest_grip(self.wheel_angle, lo if self.sign > 0 else hi)
+
+    def _new_grasp(self, fresh_reach: bool) -> None:
+        self._alpha = self._start_alpha()
+        T_grip = self.model.grip_frame(self._T_valve, self._alpha)
+        params = GraspParams(pregrasp_time=2.0, approach_time=0.8, settle_time=0.2, tug_time=0.3)
+        self._grasp = ReachGrasp(self.controller, self.side, T_grip, params, skip_pregrasp=not fresh_reach)
+        self._grasp.start(self.now)
+        self._enter("grasp")
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> Status | None:
+        if self.params["turns"] <= 0:
+            return self.fail(f"turns must be > 0, got {self.params['turns']}")
+        timeout = self.params["timeout"]
+        self._deadline = self.now + (timeout if timeout > 0 else 40.0 + 45.0 * self.params["turns"])
+        why = self._locate()
+        if why:
+            return self.fail(why)
+        if self.controller.walking:  # a walk still finishing its step: check once it stands
+            self._enter("walk")
+            return Status.RUNNING
+        return self._check_stance()
+
+    def _check_stance(self) -> Status:
+        d, a, goal = self._stance_error()
+        if d <= STANCE_TOLERANCE[0] and a <= STANCE_TOLERANCE[1]:
+            self.controller.go_to_posture("crouch")
+            self._enter("crouch")
+            return Status.RUNNING
+        if d > MAX_CORRECTION[0] or a > MAX_CORRECTION[1] or self.walks >= 2:
+            return self.fail(f"not at a stance in front of the valve: {d:.2f} m and {math.degrees(a):.0f} deg "
+                             "from it (approach the valve first)")
+        left, right = self.controller.standing_feet()
+        self.controller.walk(footsteps_towards(left, right, *goal, step_length=0.15))
+        self.walks += 1
+        self._enter("walk")
+        self.feedback_message = f"corrective walk of {d:.2f} m, {math.degrees(a):.1f} deg to the valve stance"
+        return Status.RUNNING
+
+    def step(self) -> Status:
+        c = self.controller
+        if c.fallen:
+            return self.fail(f"fell: {c.fall_reason}")
+        if self.now > self._deadline:
+            return self.fail(f"timed out after {self.now - self.started_at:.0f} s having turned "
+                             f"{math.degrees(self.turned):.0f} of {math.degrees(self.goal):.0f} deg")
+        handler = getattr(self, f"_stage_{self.stage}")
+        return handler()
+
+    # --- stages ----------------------------------------------------------------------------------
+    def _stage_walk(self) -> Status:
+        if self.controller.walking or self.controller.state != "standing" or self._since() < 0.3:
+            return Status.RUNNING
+        why = self._locate()  # the recogniser kept updating it while we walked
+        return self.fail(why) if why else self._check_stance()
+
+    def _stage_crouch(self) -> Status:
+        if self._since() < CROUCH_S:
+            return Status.RUNNING
+        why = self._locate()
+        if why:
+            return self.fail(why)
+        self._new_grasp(fresh_reach=True)
+        return Status.RUNNING
+
+    def _stage_grasp(self) -> Status:
+        status = self._grasp.update(self.now)
+        if status is Status.RUNNING:
+            return status
+        if status is Status.SUCCESS:
+            self.retries = 0
+            return self._begin_stroke()
+        self.misses.append(self._grasp.reason)
+        self.log.info("%s: %s", self.name, self._grasp.reason)
+        if self.retries >= 1:
+            return self._abandon(f"{self._grasp.reason}; the retry from a fresh recognition missed too")
+        self.retries += 1
+        self.controller.move_hand(self.side, standoff(self._grasp.T_grasp, self._grasp.p.standoff), RETRACT_S)
+        self._enter("recover")
+        return Status.RUNNING
+
+    def _stage_recover(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
+        why = self._locate()  # a fresh recognition: the target as the recogniser has it now
+        if why:
+            return self._abandon(why)
+        self._new_grasp(fresh_reach=True)
+        return Status.RUNNING
+
+    def _begin_stroke(self) -> Status:
+        remaining = self.goal + TURN_MARGIN - self.turned
+        lo, hi = STROKE_RANGE[self.side]
+        room = (hi - self._alpha) if self.sign > 0 else (self._alpha - lo)
+        # A stroke ends at the range's end, unless a little more finishes the job: that saves a
+        # whole regrasp for a few degrees.
+        if remaining <= room + FINAL_OVERRUN:
+            room = remaining
+        stroke = max(math.radians(10.0), min(room, remaining) + self._lag)
+        self._stroke_cmd = self.sign * stroke
+        T_start = self._grasp.T_grasp
+        path = arc_path(T_start, self._centre, self._axis, self._stroke_cmd)
+        self.controller.move_hand_path(self.side, path, [abs(self._stroke_cmd) / STROKE_RATE / len(path)] * len(path))
+        self._tracker = AngleTracker()
+        self._a0 = self._measured_angle()
+        self._last_held = self._a0
+        self._samples = [self.controller.measured_palm_pose(self.side)[:3, 3]]
+        self._moments = []
+        self._slipped = False
+        self._enter("turn")
+        return Status.RUNNING
+
+    def _stage_turn(self) -> Status:
+        c = self.controller
+        a = self._measured_angle()
+        if c.hand_state(self.side) == "holding" and not self._slipped:
+            self._last_held = a
+            T_palm = c.measured_palm_pose(self.side)
+            self._samples.append(T_palm[:3, 3])
+            m = moment_about_axis(c.wrist_wrench(self.side), sensor_position(T_palm, self.side),
+                                  self._centre, self._axis)
+            self._moments.append(-self.sign * m)  # the rim resists: a moment against the motion
+        else:
+            self._slipped = True
+        if not c.hand_done(self.side):
+            return Status.RUNNING
+        achieved = self._last_held - self._a0  # signed, CCW positive
+        refined = self._refine_centre()
+        if refined is not None:
+            achieved = refined
+        resist = float(np.median(self._moments)) if self._moments else 0.0
+        carried = resist >= MIN_RESIST_MOMENT and not self._slipped
+        counted = self.sign * achieved if carried else 0.0
+        self.strokes.append({"commanded_deg": math.degrees(self._stroke_cmd), "achieved_deg": math.degrees(achieved),
+                             "resist_nm": resist, "held": not self._slipped, "counted_deg": math.degrees(counted)})
+        self.log.info("%s: stroke %d commanded %.1f deg, hand swept %.1f deg, rim resisted %.2f N m%s",
+                      self.name, len(self.strokes), math.degrees(self._stroke_cmd), math.degrees(achieved), resist,
+                      "" if carried else " (not counted)")
+        if carried:
+            self.turned += counted
+            self.wheel_angle += achieved
+            self._lag = max(0.0, abs(self._stroke_cmd) - abs(achieved))
+        c.release(self.side)
+        self._enter("release")
+        if self._slipped:
+            return self._abandon_or_retry("the hand lost the rim during a stroke")
+        if carried and abs(achieved) < MIN_FOLLOW * abs(self._stroke_cmd):
+            return self._abandon(f"the wheel did not follow the hand: it turned {math.degrees(abs(achieved)):.0f} "
+                                 f"of {math.degrees(abs(self._stroke_cmd)):.0f} deg (stuck?)")
+        if not carried:
+            return self._abandon(f"the wrist felt no load while turning ({resist:.2f} N m < "
+                                 f"{MIN_RESIST_MOMENT} N m): the rim was not turned")
+        return Status.RUNNING
+
+    def _refine_centre(self) -> float | None:
+        """Fit the circle the held palm swept (the rim turns about the true axis) and move the
+        wheel centre there; return the stroke's angle about the refined centre, or None.
+
+        A recognised centre a few millimetres off sideways makes the angle swept over a 120 deg
+        stroke read degrees wrong (and the next grip mark be missed); the hand's own arc is a
+        far better measure of where the axis is (cf. thesis Eq. 5.1's wheel frame).
+        """
+        if len(self._samples) < FIT_MIN_SAMPLES:
+            return None
+        centre, radius, rms = fit_circle(self._samples, self._centre, self._axis)
+        shift = float(np.linalg.norm(centre - self._centre))
+        ok = rms <= FIT_MAX_RMS and shift <= FIT_MAX_SHIFT and abs(radius - self.model.radius) < 0.05
+        self.centre_fits.append({"shift_mm": 1000 * shift, "radius_m": radius, "rms_mm": 1000 * rms, "used": ok})
+        if not ok:
+            return None
+        x = self._T_valve[:3, 0]
+        new = centre + ((self._centre - centre) @ x) * x  # in the wheel plane; depth as recognised
+        self._T_valve = self._T_valve.copy()
+        self._T_valve[:3, 3] = new
+        if self._T_recognised is not None:
+            self._fit_offset = new - self._T_recognised[:3, 3]
+        tracker = AngleTracker()
+        angles = [tracker.update(angle_about_axis(p, new, self._axis, self._T_valve[:3, 2])) for p in self._samples]
+        return angles[-1] - angles[0]
+
+    def _abandon_or_retry(self, why: str) -> Status:
+        self.misses.append(why)
+        if self.retries >= 1:
+            return self._abandon(why)
+        self.retries += 1
+        self._enter("release")
+        return Status.RUNNING
+
+    def _stage_release(self) -> Status:
+        if self._since() < RELEASE_S:
+            return Status.RUNNING
+        T_end = rotate_about_axis(self._grasp.T_grasp, self._centre, self._axis, self._stroke_cmd)
+        self._T_end = T_end
+        self.controller.move_hand(self.side, standoff(T_end, self._grasp.p.standoff), RETRACT_S)
+        self._enter("retract")
+        return Status.RUNNING
+
+    def _stage_retract(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
+        if self.turned >= self.goal:
+            self.controller.move_hand(self.side, standoff(self._T_end, FINAL_STANDOFF), RETRACT_S)
+            self._enter("finish")
+            return Status.RUNNING
+        if self.retries:  # the last stroke slipped: re-read the target before the regrasp
+            why = self._locate()
+            if why:
+                return self._abandon(why)
+        # Return along the arc at the stand-off to the next stroke's grip mark.
+        nxt = self._start_alpha()
+        delta = nxt - (self._alpha + self._stroke_cmd)
+        path = arc_path(standoff(self._T_end, self._grasp.p.standoff), self._centre, self._axis, delta)
+        path[-1] = standoff(self.model.grip_frame(self._T_valve, nxt), self._grasp.p.standoff)
+        self.controller.move_hand_path(self.side, path, [max(0.8, abs(delta) / (2 * STROKE_RATE)) / len(path)] * len(path))
+        self._enter("return")
+        return Status.RUNNING
+
+    def _stage_return(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
+        self._new_grasp(fresh_reach=False)
+        return Status.RUNNING
+
+    def _stage_finish(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
+        self._rest_arm()
+        self.controller.go_to_posture("stand")
+        self._enter("stand")
+        return Status.RUNNING
+
+    def _stage_stand(self) -> Status:
+        if self._since() < STAND_S:
+            return Status.RUNNING
+        self.feedback_message = (f"turned the valve {math.degrees(self.turned):.0f} deg "
+                                 f"({self.turned / (2 * math.pi):.2f} turns) in {len(self.strokes)} strokes")
+        return Status.SUCCESS
+
+    def _stage_failing(self) -> Status:
+        if self._since() < STAND_S:
+            return Status.RUNNING
+        return self.fail(self._why)
+
+    def _abandon(self, why: str) -> Status:
+        """Fail safely: open the hand, back it off, arm to rest, stand up; then FAILURE with ``why``."""
+        self._why = f"{why} (turned {math.degrees(self.turned):.0f} of {math.degrees(self.goal):.0f} deg)"
+        self.controller.release(self.side)
+        T = self.controller.palm_pose(self.side, "gait")
+        self.controller.move_hand(self.side, standoff(T, FINAL_STANDOFF - 0.05), RETRACT_S)
+        self._enter("abandon")
+        return Status.RUNNING
+
+    def _stage_abandon(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
+        self._rest_arm()
+        self.controller.go_to_posture("stand")
+        self._enter("failing")
+        return Status.RUNNING
+
+    def _rest_arm(self) -> None:
+        self.controller.release(self.side)
+        self.controller.set_hand_impedance(self.side, False)
+        self.controller.release_hand_target(self.side)
+
+    def halt(self) -> None:
+        c = self.controller
+        if self.stage == "walk" and c.walking:
+            c.stop()
+            return
+        if self.stage not in ("idle", "walk", "crouch"):
+            self._rest_arm()
+        if not c.walking:
+            c.go_to_posture("stand")
+
+    def at_rest(self) -> bool:
+        return self.controller.at_rest() and self.controller.hand_done(self.side)
+
+    def making_progress(self) -> bool:
+        return self.phase is Phase.ACTIVE and self.stage not in ("idle", "failing")
+
+
+class TurnValveSkill(Skill):
+    """Grasp a valve wheel's rim and turn it ``turns`` full turns, regrasping as needed."""
+
+    name = "turn_valve"
+    description = ("turn the valve target's wheel by `turns` full turns with one hand (stance check and "
+                   "corrective walk, rim grasp with a tug test, 120 deg strokes, regrasps)")
+    category = Category.MANIPULATION
+    resources = frozenset({"arms", "legs", "base"})
+    reads = ("control", "pose", "targets")
+    parameters = (
+        Parameter("target", "str", "valve", "world-model target id of the valve"),
+        Parameter("turns", "float", 1.0, "full turns to make (> 0)"),
+        Parameter("direction", "str", "ccw", "ccw (counter-clockwise as the robot sees it: opens a "
+                                             "right-handed valve) or cw", choices=("ccw", "cw")),
+        Parameter("hand", "str", "right", "the hand that turns", choices=("right", "left")),
+        Parameter("timeout", "float", 0.0, "fail after this many seconds (0: 40 s + 45 s per turn)"),
+    )
+    preconditions = (controller_ready,)
+    hold_conditions = (upright,)
+    behaviour = TurnValveBehaviour
