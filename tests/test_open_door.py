@@ -58,6 +58,7 @@ class GroundTruthDoorRecogniser(Estimator):
         self.err_yaw = math.radians(rng.uniform(-1, 1) * yaw_deg)
         self.offset = np.asarray(offset, dtype=float)
         self.writes = 0
+        self.history: list[tuple[float, float]] = []
 
     def _true(self) -> tuple[np.ndarray, np.ndarray]:
         m, d, info = self.sim.model, self.sim.data, self.sim.scene
@@ -72,7 +73,9 @@ class GroundTruthDoorRecogniser(Estimator):
         return T_door, T_hinge
 
     def update(self, frame, control, world) -> None:
-        if door_angle(self.sim.model, self.sim.data, self.sim.scene) > math.radians(0.5) and self.writes:
+        angle = door_angle(self.sim.model, self.sim.data, self.sim.scene)
+        self.history.append((frame.stamp, math.degrees(angle)))  # scoring: the true door angle
+        if angle > math.radians(0.5) and self.writes:
             return
         gt = self.sim.ground_truth()
         T_wb = np.eye(4)  # planar: a recogniser levels its view with the IMU
@@ -108,7 +111,8 @@ def run_open_door(seed: int, offset=(0.0, 0.0, 0.0), max_seconds: float = 120.0,
     mission = Mission.from_function(build_tree, name="open_door_test", scene="door", max_seconds=max_seconds)
     t0 = time.process_time()
     runner = Runner(mission, backend=sim)
-    runner.add_estimator(GroundTruthDoorRecogniser(sim, runner.controller, seed, offset=offset))
+    recogniser = GroundTruthDoorRecogniser(sim, runner.controller, seed, offset=offset)
+    runner.add_estimator(recogniser)
     summary = runner.run()
     node = nodes["open_door"]
     gt = sim.ground_truth()
@@ -122,7 +126,9 @@ def run_open_door(seed: int, offset=(0.0, 0.0, 0.0), max_seconds: float = 120.0,
     }
     print(figures)
     for line in node.log_lines:
-        print("  ", line)
+        t = float(line.split()[0][2:])
+        true = next((a for ts, a in recogniser.history if ts >= t), recogniser.history[-1][1])
+        print(f"   {line}   [true door {true:.0f} deg]")
     return runner, node, figures
 
 
@@ -141,15 +147,61 @@ def test_door_model_matches_the_recognised_frame():
     assert opened[0, 3] > 0.3  # away from the robot
 
 
+def test_door_model_matches_the_scene_grip_site():
+    """Placed at the true door frame, the object model's grip is the scene's grasp site (scoring
+    the model against the scene it mirrors; the skill never sees this)."""
+    sim = SimBackend("door", 3, lidar=False, camera=False)
+    T_door, T_hinge = GroundTruthDoorRecogniser(sim, None, 3)._true()
+    hinge_d = (np.linalg.inv(T_door) @ np.append(T_hinge[:3, 3], 1.0))[:3]
+    g = DoorGeometry(T_door, hinge_d)
+    site = sim.model.site("door_lever_grip_near").id
+    grip = g.grip()
+    assert np.linalg.norm(grip[:3, 3] - sim.data.site_xpos[site]) < 1e-6
+    assert np.allclose(grip[:3, :3], sim.data.site_xmat[site].reshape(3, 3), atol=1e-6)
+    assert g.h == 1.0 and g.radius == pytest.approx(0.835, abs=1e-6)
+
+
+def test_arm_planner_reaches_the_pregrasp_around_the_door_model():
+    """OMPL + fcl: from the standing posture to the lever's pre-grasp; every waypoint clear."""
+    from keizoku.robot.description import STAND_POSTURE
+    from keizoku.skills.arm_planning import ArmKinematics, ArmPlanner, PlanningError
+
+    kin = ArmKinematics()
+    T_base = np.eye(4)
+    T_base[:3, 3] = (0.0, 0.0, 0.98)
+    kin.set_state(T_base, STAND_POSTURE)
+    T_door = np.eye(4)
+    T_door[:3, 3] = (0.40, -0.21, 1.0)  # the skill's stance: lever axis 0.39 m ahead, 0.30 m right
+    g = DoorGeometry(T_door, np.array([0.04, 0.835, 0.0]))
+    pre = g.grip()
+    pre[:3, 3] -= 0.08 * pre[:3, 2]
+    planner = ArmPlanner(kin, seed=0)
+    obstacles = g.obstacles()
+    plan = planner.plan("right", pre, obstacles, time_limit=2.0)
+    assert np.linalg.norm(plan.palms[-1][:3, 3] - pre[:3, 3]) < 0.005
+    for q in plan.joints:
+        assert not planner.collisions("right", q, obstacles)
+    # A goal inside the door panel cannot be reached.
+    inside = g.grip()
+    inside[:3, 3] += 0.08 * inside[:3, 2]
+    with pytest.raises(PlanningError):
+        planner.plan("right", inside, obstacles, time_limit=0.5)
+
+
 @pytest.mark.slow
-def test_open_door_seed0_unlatches_opens_60_and_walks_through():
-    runner, node, f = run_open_door(0)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_open_door_unlatches_opens_60_deg_without_falling(seed):
+    """Seed 0 also walks through (1 m past the door plane); 1 and 2 stop at the open door (CPU budget)."""
+    through = 1.0 if seed == 0 else 0.0
+    runner, node, f = run_open_door(seed, walk_through=through)
     assert f["success"], f["reason"]
     assert not f["fell"]
-    assert f["turned_deg"] >= 45.0
+    assert f["turned_deg"] >= 45.0 and f["unlatched_deg"] >= 3.0
     assert f["door_deg"] >= 60.0  # ground truth: scoring
-    assert f["believed_open_deg"] >= 60.0 and f["believed_open_deg"] <= f["door_deg"] + 3.0  # a lower bound
-    assert f["base_x"] > f["door_x"] + 0.7  # through the doorway
+    # The skill's own figure is a lower bound of the truth and itself past 60 deg.
+    assert 60.0 <= f["believed_open_deg"] <= f["door_deg"] + 3.0
+    if through:
+        assert f["base_x"] > f["door_x"] + 0.9  # through the doorway
 
 
 @pytest.mark.slow

@@ -64,6 +64,18 @@ def _quiet_stdout():
         os.close(saved)
 
 
+_OMPL_SEEDED: list[int] = []
+
+
+def _seed_ompl(ou, seed: int) -> None:
+    """Seed OMPL's global RNG once per process (it refuses a new seed once sampling started, so
+    plans are repeatable for the same sequence of planning calls in a process)."""
+    if not _OMPL_SEEDED:
+        ou.setLogLevel(ou.LOG_WARN)
+        ou.RNG.setSeed(int(seed))
+        _OMPL_SEEDED.append(int(seed))
+
+
 def _rot(rpy: Sequence[float]) -> np.ndarray:
     return np.array(pin.rpy.rpyToMatrix(*map(float, rpy)))
 
@@ -288,9 +300,11 @@ class ArmPlanner:
         from ompl import base as ob, geometric as og, util as ou
 
         kin = self.kin
-        q_start = kin.arm_q(side)
-        saved = kin.q.copy()
         lo, hi = kin.limits(side)
+        # Measured joints may sit a hair past a limit (encoder noise, a servo pushed to its stop).
+        q_start = np.clip(kin.arm_q(side), lo + 1e-6, hi - 1e-6)
+        kin.set_arm(side, q_start)
+        saved = kin.q.copy()
         # The chest check only where the start itself is clear of it (the rest posture's hand
         # hangs close beside the hips, the margin may touch).
         self_check = not any(h.endswith("chest_link") for h in self.collisions(side, q_start, Obstacles()))
@@ -310,8 +324,7 @@ class ArmPlanner:
                 raise PlanningError(f"no collision-free {side} arm configuration reaches the pre-grasp "
                                     f"pose at {np.round(goal_palm[:3, 3], 3).tolist()}")
         n = len(lo)
-        ou.RNG.setSeed(self.seed + 1)
-        ou.setLogLevel(ou.LOG_WARN)
+        _seed_ompl(ou, self.seed + 1)
         space = ob.RealVectorStateSpace(n)
         bounds = ob.RealVectorBounds(n)
         for i in range(n):

@@ -190,9 +190,9 @@ STANCE_X = -0.39  # feet midpoint behind the door face for the lever grasp [m]
 STANCE_Y = 0.30  # toward the hinge from the lever axis: the line the robot walks through on [m]
 SHOULDER = (-0.03, 0.24, 0.52)  # shoulder from the stance (x, |y|) and above the base [m]
 PREGRASP = 0.08  # stand-off of the pre-grasp along the palm normal [m]
-PUSH_RADIUS = 0.535  # the push hand's contact on the door, from the hinge [m]
+PUSH_RADIUS = 0.42  # the push hand's contact on the door, from the hinge [m]
 PUSH_Z = 0.25  # above the handle: the contact height (shoulder - 0.25 m: a long reach) [m]
-REACH_MAX = 0.46  # horizontal shoulder-to-palm distance the push strokes stay within [m]
+REACH_MAX = 0.52  # horizontal shoulder-to-palm distance the push strokes stay within [m]
 BODY_FRONT = 0.17  # from the stance: the chest, toes and a margin [m]
 BODY_HALF = 0.30  # half-width of the body with the arms at rest [m]
 CONTACT_N = 4.0  # N along the door normal on the wrist F/T: the palm touches the door
@@ -218,6 +218,7 @@ class OpenDoorBehaviour(SkillBehaviour):
         self.report: dict = {}
         self._t_plan = 0.0
         self._stroke_to = 0.0
+        self._corrections = 0
 
     # --- helpers -----------------------------------------------------------------------------
     def _note(self, text: str) -> None:
@@ -305,7 +306,7 @@ class OpenDoorBehaviour(SkillBehaviour):
         self._stance_goal = goal
         self._note(f"attempt {self.attempts}: stance at ({goal[0]:.2f}, {goal[1]:.2f}) for the "
                    f"{self.lever_hand} hand on the lever")
-        if self._walk_to(goal):
+        if self._walk_to(goal, step_length=0.2):
             self._go("stance", self._walk_timeout)
         else:
             self._go("stance", 5.0)
@@ -325,13 +326,28 @@ class OpenDoorBehaviour(SkillBehaviour):
             return Status.RUNNING
         d, a = self._stance_error(self._stance_goal)
         if d > 0.05 or a > math.radians(4.0):
-            if self._elapsed() > 1.0 and self._walk_to(self._stance_goal):
+            if self._elapsed() > 1.0 and self._walk_to(self._stance_goal, step_length=0.2):
                 return Status.RUNNING
         return self._plan_reach()
 
     # --- 2. reach (OMPL + fcl) ---------------------------------------------------------------
     def _plan_reach(self) -> Status:
+        why = self._read_door()  # the latest recognition, seen from the stance
+        if why:
+            return self.fail(f"at the door stance: {why}")
         side, d = self.lever_hand, self.door
+        # Stance correction from the fresh recognition (thesis ch. 6 §3.4): the target seen from
+        # here may have moved against the one walked to (odometry drift).
+        goal = d.pose2d(STANCE_X, d.h * STANCE_Y)
+        err, yaw_err = self._stance_error(goal)
+        if (err > 0.025 or yaw_err > math.radians(3.0)) and self._corrections < 2:
+            self._corrections += 1
+            self._stance_goal = goal
+            self._note(f"stance corrected by {100 * err:.1f} cm, {math.degrees(yaw_err):.1f} deg from the latest "
+                       "recognition")
+            if self._walk_to(goal, step_length=0.2):
+                self._go("stance", self._walk_timeout)
+                return Status.RUNNING
         js = self.context.snapshot().value("joint_state")
         if js is None:
             return self.fail("no joint_state in the world model to plan the reach from")
@@ -553,7 +569,7 @@ class OpenDoorBehaviour(SkillBehaviour):
         self.controller.set_hand_impedance(side, False)
         # Into the door's arc 6 cm short of the face at the believed angle, then touch.
         pre = self._palm_on_door(self._stroke_from, back=0.06)
-        self.controller.move_hand_path(side, [pre], [1.6])
+        self.controller.move_hand_path(side, [pre], [1.2])
         self._go("stroke_reach", 5.0)
         return Status.RUNNING
 
@@ -566,8 +582,8 @@ class OpenDoorBehaviour(SkillBehaviour):
         n = max(2, int(math.ceil(math.degrees(th1 - th0) / 5.0)))
         wps = [self._palm_on_door(th0, back=0.01)]
         wps += [self._palm_on_door(th0 + (th1 - th0) * k / n, back=-0.01) for k in range(1, n + 1)]
-        # About 10 deg/s along the arc, slow at the ends (smoothstep per segment).
-        durs = [0.6] + [max(0.3, (th1 - th0) / n / math.radians(12.0))] * n
+        # About 20 deg/s along the arc (smoothstep per segment).
+        durs = [0.5] + [max(0.25, (th1 - th0) / n / math.radians(20.0))] * n
         self.controller.move_hand_path(side, wps, durs)
         self._contact_max = -math.inf
         self._contact_seen = 0
