@@ -71,6 +71,19 @@ class Impedance:
         self.v[:] = 0.0
 
 
+def external_wrench(T_world_hand: np.ndarray, wrench: np.ndarray, extra_mass: float = 0.0) -> np.ndarray:
+    """The environment's wrench on the hand (6,), world-aligned, the hand's weight removed.
+
+    ``wrench`` is the wrist F/T reading in the sensor (``*_hand``) frame, ``T_world_hand`` that
+    frame's pose; ``extra_mass`` a held object's share [kg]. The same compensation the impedance
+    (Eq. 5.3) uses, for skills that check contact and grasps (a missed grasp carries no load).
+    """
+    R = np.asarray(T_world_hand, dtype=float)[:3, :3]
+    w = np.asarray(wrench, dtype=float)
+    f = R @ w[:3] + (HAND_MASS + extra_mass) * G * np.array([0, 0, 1.0])
+    return np.concatenate([f, R @ w[3:]])
+
+
 @dataclass
 class _Motion:
     waypoints: list  # 4x4 poses, first = where the palm was

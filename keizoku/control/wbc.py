@@ -29,7 +29,7 @@ import placo
 
 from keizoku.control.footsteps import Footstep
 from keizoku.control.gait import GaitGenerator, GaitParams, GaitTargets
-from keizoku.control.hands import HandController
+from keizoku.control.hands import HandController, external_wrench
 from keizoku.control.stabilizer import Stabilizer, StabilizerParams
 from keizoku.control.state import MeasuredState, StateEstimator
 from keizoku.control.torque_limiter import TorqueLimiter, limiter_params_from_servo
@@ -205,6 +205,17 @@ class WholeBodyController:
 
     def release(self, side: str) -> None:
         self._hand_close[side] = False
+
+    def hand_state(self, side: str) -> str:
+        """The hand's report in the newest sensor frame: "open", "closed" (on nothing) or "holding"."""
+        return str(self.io.read().hand_state[side])
+
+    def wrist_wrench(self, side: str) -> np.ndarray:
+        """The environment's wrench on ``side``'s hand (6,: force N, moment N m), gait-frame axes,
+        the hand's weight removed (``hands.external_wrench``), from the newest sensor frame."""
+        T = np.array(self.robot.get_T_world_frame(f"{side}_hand"))
+        w = self.io.read().wrenches[f"{side}_hand"]
+        return external_wrench(T, w, self.hands.extra_mass[side])
 
     def measured_palm_pose(self, side: str) -> np.ndarray:
         """The palm pose (4x4, gait frame) the *measured* joints give, anchored at the soles.

@@ -477,6 +477,16 @@ class ControllerHandle:
                 T = np.linalg.inv(np.array(self._c.robot.get_T_world_fbase())) @ T
         return T
 
+    def hand_state(self, side: str) -> str:
+        """The hand's own report: "open", "closed" (closed on nothing: a missed grasp) or "holding"."""
+        with self._lock:
+            return self._c.hand_state(side)
+
+    def wrist_wrench(self, side: str) -> np.ndarray:
+        """The environment's wrench on the hand (6,: N, N m), gait-frame axes, hand weight removed."""
+        with self._lock:
+            return np.array(self._c.wrist_wrench(side))
+
     def hand_done(self, side: str) -> bool:
         """The hand's last motion has reached its end time."""
         return bool(self._c.hands.done(side, self._c.io.time))
