@@ -83,11 +83,12 @@ def test_parameter_file_round_trip_and_the_node_loads_it(tmp_path):
 
 
 def test_the_robot_file_is_what_the_node_uses_by_default():
-    # keizoku/robot/velocity_error.yaml, written by the tool; its values lie near Table 4.1's x
-    # sigma and well under its y and yaw sigmas (the simulated robot turns as commanded).
+    # keizoku/robot/velocity_error.yaml, written by the tool: a real, non-trivial fit, under
+    # Table 4.1's x, y and yaw sigmas (the simulated robot walks and turns as commanded far better
+    # than real JAXON did)
     err = load_velocity_error()
     assert LocalizationConfig().walk_error == err
-    assert 0.03 < err.sigma[0] < 0.15 and err.sigma[1] < 0.15 and err.sigma[5] < 0.15
+    assert 0.005 < err.sigma[0] < 0.075 and 0.005 < err.sigma[1] < 0.15 and 0.001 < err.sigma[5] < 0.15
 
 
 def test_bad_parameter_files_are_one_line_errors(tmp_path):
@@ -101,3 +102,31 @@ def test_bad_parameter_files_are_one_line_errors(tmp_path):
         load_velocity_error(p)
     with pytest.raises(ValueError, match="does not exist"):
         load_velocity_error(tmp_path / "missing.yaml")
+
+
+def test_cli_prints_beside_table_4_1_and_writes_the_file(tmp_path, monkeypatch, capsys):
+    """The command's plumbing (options, table, file, --dry-run). The simulated walk is replaced by
+    a synthetic fit here (its maths are tested above; the walk costs a minute of CPU)."""
+    from keizoku.benchmarks import localize
+    from keizoku.cli import main
+
+    fit = VelocityError(bias=(0.002, 0.0, 0.0, 0.0, 0.0, 0.0), sigma=(0.03, 0.09, 0.01, 0.05, 0.02, 0.02))
+    trial = localize.IdentifyTrial(seed=0, errors=np.zeros((60, 6)), walking_seconds=70.0, sim_seconds=80.0,
+                                   wall_seconds=1.0, fell=False)
+    calls = []
+
+    def fake(trials, loops, seed, scene, window, widen):
+        calls.append((trials, loops, seed, scene, window, widen))
+        return fit, [trial] * trials
+
+    monkeypatch.setattr(localize, "identify_velocity_error_trials", fake)
+    out = tmp_path / "ve.yaml"
+    assert main(["identify", "velocity-error", "--dry-run", "--out", str(out), "--trials", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "Table 4.1" in text and "dry run" in text and not out.exists()
+    assert calls[-1] == (2, 1, 0, "flat", 1.0, 1.5)
+    row = next(line for line in text.splitlines() if line.startswith("yaw "))
+    assert "0.0200" in row and "0.150" in row  # the fit beside Table 4.1's gait yaw sigma
+    assert main(["identify", "velocity-error", "--out", str(out), "--widen", "2"]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert load_velocity_error(out).sigma == pytest.approx(fit.sigma)

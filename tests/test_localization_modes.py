@@ -14,8 +14,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from keizoku.world_model.localization.motion_models import CarInput, SkateInput, WalkInput
-from keizoku.world_model.localization.node import LocalizationNode
+from keizoku.world_model.localization.motion_models import TABLE_4_1_GAIT, CarInput, SkateInput, WalkInput
+from keizoku.world_model.localization.node import LocalizationConfig, LocalizationNode
 from keizoku.world_model.store import WorldModel
 
 DT = 0.002  # the control period
@@ -25,7 +25,9 @@ class Feed:
     """Drives a node tick by tick with a level IMU and a commanded base velocity."""
 
     def __init__(self):
-        self.node = LocalizationNode(initial_pose=np.array([1.0, -0.5, 1.0, 0.0, 0.0, 0.2]))
+        # Table 4.1's gait error, not the identified file's: the test must not depend on a refit
+        self.node = LocalizationNode(config=LocalizationConfig(walk_error=TABLE_4_1_GAIT),
+                                     initial_pose=np.array([1.0, -0.5, 1.0, 0.0, 0.0, 0.2]))
         self.world = WorldModel()
         self.t = 0.0
 

@@ -15,6 +15,15 @@ Every source (``gait``: integrated gait target only; ``vo``: raw VO chain; ``pf`
 ``pf_slam``: PF + virtual-scan SLAM) is expressed in the world through one planar transform fixed
 at the start (its estimate at t0 onto the true pose at t0: the odometry origin is where the robot
 stood) and compared to the true base pose at 10 Hz: mean absolute and final error in x, y, z, yaw.
+
+``python -m keizoku.benchmarks.localize --record FILE.rrd [--distance M]`` runs the same walk and
+writes a Rerun recording of every source's trajectory and the ground truth over the map
+accumulated twice, with the gait-only and with the PF + SLAM poses (:class:`LocalizationRecording`),
+and adds both maps' wall sharpness against the room's true walls to the JSON.
+
+``keizoku identify velocity-error`` (:func:`identify_main`) also lives here: it fits the walking
+velocity-error model (Eqs. 4.7-4.9) from walks scored against ground truth and writes
+``keizoku/robot/velocity_error.yaml``, which ``LocalizationNode`` loads.
 """
 
 from __future__ import annotations
