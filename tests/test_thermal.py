@@ -319,7 +319,7 @@ def test_high_load_profile_is_deterministic_and_high():
 
 # -- the corrected heat input (copper at the winding, winding lag) ----------------------------------
 
-CORR = dict(k_h=2.8e-5, k_c=6.5e-3, alpha=0.0039, winding_ratio=0.25, lag_s=3.2)  # an ankle-like class
+CORR = {"k_h": 2.8e-5, "k_c": 6.5e-3, "alpha": 0.0039, "winding_ratio": 0.25, "lag_s": 3.2}  # ankle-like
 
 
 def test_identify_corrected_recovers_the_thesis_pair():
@@ -382,7 +382,7 @@ def test_corrected_step_is_step_size_robust_and_matches_the_estimator():
                          120.0, CORR["alpha"], winding_ratio=CORR["winding_ratio"],
                          winding_lag_s=CORR["lag_s"])
     assert p.corrected
-    t, tau = th.high_load_profile(p.continuous_torque(), 400.0, 0.05, seed=2)
+    _, tau = th.high_load_profile(p.continuous_torque(), 400.0, 0.05, seed=2)
     ends = {}
     for stride in (1, 10, 40):  # 0.05 s, 0.5 s and 2 s steps on the same heat (RMS torque)
         est = th.ThermalEstimator(p)
@@ -443,3 +443,30 @@ def test_corrected_state_round_trip_and_file(tmp_path):
         a.update(tau, 0.01)[0] = 0.0
     with pytest.raises(ValueError, match=">= 0"):
         th.write_identified(path, "knee", 8.7e-6, 7.2e-3, winding_lag_s=-1.0)
+
+
+def test_model_steps_every_20_ms_on_the_ticks_rms_torque():
+    """At 2 ms ticks the model steps every 10th tick on the interval's RMS torque: same heat."""
+    p = th.ThermalParams(("left_ankle_pitch", "left_knee"), ("ankle_pitch", "knee"), [CORR["k_h"], 8.7e-6],
+                         [CORR["k_c"], 7.2e-3], 100.0, 25.0, 120.0, CORR["alpha"],
+                         winding_ratio=[CORR["winding_ratio"], 0.28], winding_lag_s=[CORR["lag_s"], 3.2])
+    t, tau = th.high_load_profile(1.1 * p.continuous_torque(), 40.0, 0.002, seed=6)
+    every = th.ThermalEstimator(p, model_step_s=0.0)
+    est = th.ThermalEstimator(p)
+    assert est.model_step_s == th.DEFAULT_MODEL_STEP_S == 0.02
+    worst = 0.0
+    for k in range(t.size):
+        every.update(tau[k], 0.002)
+        T = est.update(tau[k], 0.002)
+        if k % 10 == 9:  # just after a model step
+            worst = max(worst, float(np.abs(T - every.T).max()))
+    assert worst < 1e-3 and every.T.max() > 30.0
+    lim = est.torque_limits()
+    assert est.torque_limits() is lim and not lim.flags.writeable  # once per model step
+    est.update(tau[-1], 0.002)  # pending: the estimate and limits are the last step's
+    assert est.torque_limits() is lim and est.time_s == pytest.approx(t.size * 0.002 + 0.002)
+    before = est._T
+    np.testing.assert_array_less(0.0, est.T - before + 1e-12)  # .T integrates the pending tick
+    assert est.torque_limits() is not lim
+    with pytest.raises(ValueError):
+        th.ThermalEstimator(p, model_step_s=-1.0)

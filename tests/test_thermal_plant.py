@@ -192,7 +192,7 @@ def test_identified_estimator_tracks_plant_over_30_minutes():
           f"(worst {c['worst_joint']}); thesis model: {t['max_abs_error_c']:.2f} °C; plant peaks "
           f"housing {tr['plant']['peak_housing_c']:.1f} °C / winding {tr['plant']['peak_winding_c']:.1f} °C")
     assert tr["plant"]["tripped"] == 0 and tr["plant"]["peak_housing_c"] > 90.0  # a high-load profile
-    assert c["max_abs_error_c"] < 1.0
+    assert c["max_abs_error_c"] < 0.5  # issue 4: 1 °C; 0.1-0.2 °C over seeds 0-4
     assert abs(c["mean_signed_error_c"]) < 0.2  # no bias either
     assert t["max_abs_error_c"] > 3.0  # the thesis's model on the same runs: the gap is real
     # The winding estimate (node + rho x the heat flow) follows the plant's winding within a few °C,

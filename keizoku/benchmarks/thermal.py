@@ -183,9 +183,14 @@ def track_plant(estimators: Mapping[str, thermal.ThermalParams], tau_ref: np.nda
     return out
 
 
-def update_cost_us(params: thermal.ThermalParams, n: int = 20000) -> float:
-    """CPU microseconds of one estimator update plus its torque limits, all joints (process time)."""
-    est = thermal.ThermalEstimator(params)
+def update_cost_us(params: thermal.ThermalParams, n: int = 20000,
+                   model_step_s: float = thermal.DEFAULT_MODEL_STEP_S) -> float:
+    """CPU microseconds of one 2 ms estimator tick plus its torque limits, all joints (process time).
+
+    With the default ``model_step_s`` the model steps every 10th tick (the amortised cost per
+    control tick); with 0 every tick is a full model step and a fresh limit.
+    """
+    est = thermal.ThermalEstimator(params, model_step_s=model_step_s)
     rng = np.random.default_rng(0)
     taus = rng.normal(0.0, 50.0, (256, len(params.joint_names)))
     for i in range(200):
@@ -212,8 +217,9 @@ def bench_thermal(params_path: str | None = None, duration_s: float = 1800.0, dt
         One JSON-able dict: ``max_abs_error_c`` (the default, corrected model; target 1 °C),
         ``per_class_max_abs_error_c``, ``thesis_model_max_abs_error_c`` and its per-class figures,
         the identified ``alpha_per_k`` (and rho, lag) per class, the plant's peaks, and
-        ``thermal_update_us`` (corrected model, 33 joints; target < 20 us) with
-        ``thermal_update_thesis_us`` as the baseline.
+        ``thermal_update_us`` (corrected model, 33 joints, per 2 ms control tick; target < 20 us)
+        with ``thermal_update_thesis_us`` as the baseline, and ``thermal_model_step_us`` (the
+        model stepped on every tick, no accumulation) with its thesis-model baseline.
     """
     t0 = time.process_time()
     prior = thermal.load_thermal_params(params_path)
@@ -224,6 +230,8 @@ def bench_thermal(params_path: str | None = None, duration_s: float = 1800.0, dt
     c, th = tr["corrected"], tr["thesis"]
     cost = update_cost_us(params["corrected"])
     cost_thesis = update_cost_us(params["thesis"])
+    step = update_cost_us(params["corrected"], model_step_s=0.0)
+    step_thesis = update_cost_us(params["thesis"], model_step_s=0.0)
     return {
         "max_abs_error_c": round(c["max_abs_error_c"], 3),
         "target_c": 1.0,
@@ -247,7 +255,10 @@ def bench_thermal(params_path: str | None = None, duration_s: float = 1800.0, dt
         "profile_s": duration_s, "dt_s": dt, "sensor_noise_c": noise_c, "seed": seed,
         "thermal_update_us": round(cost, 2),
         "thermal_update_thesis_us": round(cost_thesis, 2),
-        "timing": "process_time, 33 joints, update + torque_limits",
+        "thermal_model_step_us": round(step, 2),
+        "thermal_model_step_thesis_us": round(step_thesis, 2),
+        "timing": (f"process_time, 33 joints, update + torque_limits per 2 ms tick; the model steps every "
+                   f"{thermal.DEFAULT_MODEL_STEP_S * 1e3:g} ms (thermal_update_us) or every tick (model_step)"),
         "bench_cpu_s": round(time.process_time() - t0, 1),
     }
 

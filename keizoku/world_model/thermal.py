@@ -15,28 +15,31 @@ exactly the thesis's model). The node and its cooling, Eq. 3.4, and the limit's 
 stay; only the heat term of Eq. 3.2, Q_g = R_e·I²·Δt, is made more faithful to the three-part
 motor of Fig. 3.3 (left) that the thesis simplified away::
 
-    q_in = k_h·tau²·(1 + alpha·(T_w - T_a))      copper loss at the winding temperature (Eq. 3.2, R_e(T_w))
-    T_w  = T + (rho/k_c)·q_in                    winding above the node by rho x (node's steady rise)
-    dq/dt = (q_in - q)/lag_s                      the heat reaches the node through the winding's lag
-    dT/dt = q - k_c·(T - T_a)                     Eq. 3.4
+    q_in  = k_h·tau²·(1 + alpha·(T_w - T_a))     copper loss at the winding temperature (Eq. 3.2, R_e(T_w))
+    T_w   = T + (rho/k_c)·q                      winding above the node by the heat flowing out of it
+    dq/dt = (q_in - q)/lag_s                     the heat reaches the node through the winding's lag
+    dT/dt = q - k_c·(T - T_a)                    Eq. 3.4
 
 * ``alpha`` [1/K]: copper resistance rises ≈ 0.39 %/K, so a motor at 100 °C heats ≈ 30 % faster per
   N m² than at 25 °C. The thesis's one-coefficient model matched its thermocouple within ≈ 1 °C at
   a 24 °C rise; over a swing from ambient to T_max a single k_h cannot (measured against the
   simulator's plant: 7.3 °C with the thesis's model).
 * ``winding_ratio`` (rho): the copper sits in the winding, which runs above the housing by the
-  winding-to-housing resistance times the loss, rho = R_wh/R_ha of the node's rise at steady state.
-  With alpha alone (copper at the node temperature) the error stays ≈ 2 °C: in a heavy hold the
-  winding leads the housing by 20 °C and more before the housing catches up.
+  winding-to-housing resistance times the heat it passes on: rho = R_wh/R_ha, the winding's
+  steady rise over the node's. With alpha alone (copper at the node temperature) the error stays
+  ≈ 2 °C: in a heavy hold the winding leads the housing by 20 °C and more before the housing
+  catches up.
 * ``winding_lag_s``: heat made in the winding reaches the node through the winding's own thermal
-  time constant (C_w·R_wh, a few seconds); without it the node responds too early to every load
-  step (≈ 1.3 °C of the remaining error over the benchmark profile).
+  time constant (C_w·R_wh, a few seconds), and the winding's excess builds up and decays with
+  it; without the lag the node responds too early to every load step (≈ 1 °C of error over the
+  benchmark profile), and with the winding excess taken as instantaneous rather than lagged the
+  copper term overshoots every load step (0.3-0.8 °C, depending on the profile's seed).
 
 All three are identified from heating and cooling runs (:func:`identify_corrected`, Eqs. 3.5-3.10
 extended: the cooling curve's fast start gives the lag, the heating curve's slower decay than the
 cooling curve's gives alpha, a second heating load separates rho from k_h), so nothing is taken from
 the simulator's plant. With them the identified estimator tracks the plant's housing within
-≈ 0.3 °C over the 30-minute benchmark (``keizoku bench thermal``); the correction is what
+≈ 0.2-0.3 °C over the 30-minute benchmark (``keizoku bench thermal``); the correction is what
 identification (``keizoku identify thermal``) writes by default, ``--thesis-model`` fits k_h and
 k_c alone. The limit (Eq. 3.14) keeps the thesis's form with the heat coefficient at the estimated
 temperature (:func:`torque_limit`); the winding lag (seconds) is ignored against the 120 s horizon.
@@ -115,12 +118,13 @@ def exact_gain(rate: ArrayLike, dt: float) -> np.ndarray:
 
 def heat_input_terms(tau: ArrayLike, k_h: ArrayLike, k_c: ArrayLike, alpha: ArrayLike = 0.0,
                      winding_ratio: ArrayLike = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """The corrected heat input as ``q_in = a + b·(T - T_a)`` for a torque ``tau``.
+    """The corrected heat input without the winding lag, as ``q_in = a + b·(T - T_a)``.
 
-    Solving the module's ``q_in = k_h·tau²·(1 + alpha·(T_w - T_a))`` with
-    ``T_w = T + (rho/k_c)·q_in`` for q_in gives ``a = u/D``, ``b = alpha·u/D`` with ``u = k_h·tau²``
-    and ``D = 1 - alpha·rho·u/k_c`` (floored at 0.05: a torque whose copper loss would outrun any
-    cooling). With alpha = 0 this is the thesis's heat term, a = k_h·tau², b = 0.
+    With no lag the heat flowing on is the heat made, q = q_in, so the module's
+    ``q_in = k_h·tau²·(1 + alpha·(T_w - T_a))`` with ``T_w = T + (rho/k_c)·q_in`` solves to
+    ``a = u/D``, ``b = alpha·u/D`` with ``u = k_h·tau²`` and ``D = 1 - alpha·rho·u/k_c`` (floored at
+    0.05: a torque whose copper loss would outrun any cooling). This is also the lagged model's
+    steady state. With alpha = 0 it is the thesis's heat term, a = k_h·tau², b = 0.
 
     Returns:
         ``(a [°C/s], b [1/s])`` per joint.
@@ -191,11 +195,15 @@ def corrected_step(T: ArrayLike, q: ArrayLike, tau: ArrayLike, k_h: ArrayLike, k
                    lag_s: ArrayLike = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """One step of the corrected model (module docstring): node temperature and lagged heat flow.
 
-    The heat input ``q_in = a + b·(T - T_a)`` (:func:`heat_input_terms`) is evaluated at the step's
-    start; the lag's output ``q`` then follows it exactly over the step, and the node integrates
-    the lag's mean output exactly with Eq. 3.4's decay. Holding the copper feedback b·(T - T_a)
-    at its start value is the one approximation: it leaves the steady state exact and slows the
-    response by a fraction b·dt/2 (b ≈ 0.002/s: 0.01 % at 0.1 s steps, 1 % at 10 s).
+    The heat input ``q_in = k_h·tau²·(1 + alpha·(T - T_a) + (alpha·rho/k_c)·q)`` (copper at the
+    winding temperature T + (rho/k_c)·q) is evaluated at the step's start; the lag's output ``q``
+    then follows it exactly over the step, and the node integrates the lag's mean output exactly
+    with Eq. 3.4's decay. Holding the copper feedback (through T and q) at its start value is
+    the one approximation: it leaves the steady state exact; against 0.05 s steps, 0.5 s and
+    2 s steps end a 400 s high-load profile within 5 mK and 20 mK (a test). The winding
+    term stays below 1 (no thermal runaway) while alpha·rho·k_h·tau²/k_c < 1: for the identified
+    JAXON classes ≤ 0.68 at the drives' torque limits. Joints with no lag use the closed form of
+    :func:`heat_input_terms` (q = q_in).
 
     Args:
         T: node temperature [°C], per joint.
@@ -207,11 +215,18 @@ def corrected_step(T: ArrayLike, q: ArrayLike, tau: ArrayLike, k_h: ArrayLike, k
         ``(T, q)`` after the step, new arrays.
     """
     T = np.asarray(T, dtype=float)
+    q = np.asarray(q, dtype=float)
     x = T - T_a
+    lagged = np.asarray(lag_s) > 0
+    tau = np.asarray(tau, dtype=float)
+    u = np.asarray(k_h) * tau * tau
+    alpha = np.asarray(alpha, dtype=float)
+    c1 = alpha * np.asarray(winding_ratio) / np.asarray(k_c)
+    q_lag = u * (1.0 + alpha * x + c1 * q)
     a, b = heat_input_terms(tau, k_h, k_c, alpha, winding_ratio)
-    q_in = a + b * x
+    q_in = np.where(lagged, q_lag, a + b * x)
     g, m = lag_factors(lag_s, dt)
-    d = np.asarray(q, dtype=float) - q_in
+    d = q - q_in
     q_mean = q_in + d * m
     return T + (q_mean - np.asarray(k_c) * x) * exact_gain(k_c, dt), q_in + d * g
 
@@ -220,7 +235,8 @@ def winding_temperature(T: ArrayLike, q: ArrayLike, k_c: ArrayLike, winding_rati
     """Winding estimate T_w = T + (rho/k_c)·q [°C]: the node plus the winding's excess.
 
     At steady state the excess is rho times the node's rise (rho = R_wh/R_ha); ``q`` is the heat
-    flow reaching the node (:func:`corrected_step`'s lag state, or q_in without a lag).
+    flow reaching the node (:func:`corrected_step`'s lag state, or q_in without a lag). The same
+    T_w sets the copper resistance in the heat input.
     """
     return np.asarray(T, dtype=float) + np.asarray(winding_ratio) / np.asarray(k_c) * np.asarray(q)
 
@@ -518,7 +534,9 @@ def identify_corrected(heating_runs: Sequence[tuple[ArrayLike, ArrayLike, float]
     3. alpha = b_i/a_i (the heating curve's slower decay), weighted to the hotter runs;
     4. a_i = k_h·tau_i²/(1 - alpha·rho·k_h·tau_i²/K_c), i.e. 1/a_i = 1/(k_h·tau_i²) - alpha·rho/K_c:
        with two or more loads a line fit gives k_h and rho; with one, rho = 0 and
-       k_h = a/tau² (the thesis's Eq. 3.10 when alpha = 0 too).
+       k_h = a/tau² (the thesis's Eq. 3.10 when alpha = 0 too);
+    5. with rho > 0 the winding term shortens a heating curve's lag to lag/D_i
+       (D_i = 1 - alpha·rho·k_h·tau_i²/K_c): steps 2-4 once more with those lags.
 
     Args:
         heating_runs: ``(t [s], T [°C], tau [N m])`` per heating run (1-D arrays).
@@ -537,35 +555,38 @@ def identify_corrected(heating_runs: Sequence[tuple[ArrayLike, ArrayLike, float]
     if not heating_runs:
         raise ValueError("need at least one heating run")
     k_c, lag = fit_cooling_lagged(cooling_t, cooling_T, T_a)
-    fits = []
-    for t, T, tau in heating_runs:
-        tau = float(tau)
-        if tau == 0.0 or not math.isfinite(tau):
+    for tau in (r[2] for r in heating_runs):
+        if not (math.isfinite(float(tau)) and float(tau) != 0.0):
             raise ValueError("heating-run torque must be non-zero and finite")
-        c, b = fit_heating_lagged(t, T, T_a, k_c, lag)
-        fits.append((abs(tau), c, b, c * (k_c - b)))
-    taus, cs, bs, as_ = (np.array(v) for v in zip(*fits))
-    if alpha is None:
-        w = cs**2  # the copper feedback's signal grows with the rise
-        alpha_fit = float(np.sum(w * bs / as_) / np.sum(w))
-        alpha = max(alpha_fit, 0.0)
-    alpha = float(alpha)
-    if len(fits) >= 2 and np.ptp(taus) > 0.1 * taus.max() and alpha > 0:
-        A = np.stack([1.0 / taus**2, -np.ones_like(taus)], axis=1)
-        (inv_kh, s), *_ = np.linalg.lstsq(A, 1.0 / as_, rcond=None)
-        rho = max(float(s) * k_c / alpha, 0.0)
-        k_h = 1.0 / float(inv_kh) if inv_kh > 0 else float("nan")
-        if rho == 0.0:
-            k_h = float(np.mean(as_ / taus**2))
-    else:
+    taus = np.array([abs(float(r[2])) for r in heating_runs])
+    fixed_alpha = alpha
+    D = np.ones_like(taus)
+    for _ in range(2):  # the second pass fits each heating curve with its effective lag, lag/D_i
+        cs, bs = np.empty_like(taus), np.empty_like(taus)
+        for i, (t, T, _) in enumerate(heating_runs):
+            cs[i], bs[i] = fit_heating_lagged(t, T, T_a, k_c, lag / D[i])
+        as_ = cs * (k_c - bs)
+        if fixed_alpha is None:
+            w = cs**2  # the copper feedback's signal grows with the rise
+            alpha = max(float(np.sum(w * bs / as_) / np.sum(w)), 0.0)
+        alpha = float(alpha)
         rho = 0.0
         k_h = float(np.mean(as_ / taus**2))
+        if len(taus) >= 2 and np.ptp(taus) > 0.1 * taus.max() and alpha > 0:
+            A = np.stack([1.0 / taus**2, -np.ones_like(taus)], axis=1)
+            (inv_kh, s), *_ = np.linalg.lstsq(A, 1.0 / as_, rcond=None)
+            if inv_kh > 0 and s > 0:
+                k_h, rho = 1.0 / float(inv_kh), float(s) * k_c / alpha
+        D = np.maximum(1.0 - alpha * rho * k_h * taus**2 / k_c, _MIN_DENOM)
+        if lag == 0.0 or rho == 0.0:
+            break
+    fits = list(zip(taus, cs, bs))
     if not (math.isfinite(k_h) and k_h > 0 and k_c > 0):
         raise ValueError(f"identification failed (k_h={k_h}, k_c={k_c}): check the runs' loads")
     return {"k_h": k_h, "k_c": float(k_c), "alpha_per_k": alpha, "winding_ratio": rho,
             "winding_lag_s": float(lag), "time_constant_s": 1.0 / float(k_c),
             "heating": [{"tau_nm": float(tau), "steady_rise_c": float(c), "decay_rate_per_s": float(k_c - b)}
-                        for tau, c, b, _ in fits]}
+                        for tau, c, b in fits]}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -880,16 +901,27 @@ def load_thermal_params(path: str | os.PathLike[str] | None = None,
 # ------------------------------------------------------------------------------------------------
 
 
+DEFAULT_MODEL_STEP_S = 0.02
+
+
 class ThermalEstimator:
     """Online per-joint temperature estimate (Eq. 3.4/3.12) and torque limit (Eq. 3.14).
 
     Thin state around :func:`thermal_step` / :func:`corrected_step` and :func:`torque_limit`, with
     every factor that depends only on the parameters and the step length cached (per step length),
-    so a tick is a few numpy operations on 33 floats: for the thesis's model
+    so a model step is a few numpy operations on 33 floats: for the thesis's model
     ``T' = T·exp(-k_c·dt) + k_c·φ·T_a + k_h·φ·tau²`` (Eq. 3.4 solved exactly). With the corrections
     (:attr:`ThermalParams.corrected`) the heat flow through the winding lag is a second state per
     joint. A non-finite torque reading (a dropped sample) is replaced by that joint's last finite
     one rather than poisoning the temperature forever.
+
+    The model steps at most every ``model_step_s`` (``thesis/ch3.md`` §8.2: the thermal model may
+    run much slower than control; its time constants are minutes, the winding lag seconds):
+    shorter ticks only accumulate tau²·dt, and the model then steps once on the interval's RMS
+    torque, which carries the same heat (against stepping on every 2 ms tick: within 3 mK
+    over 10 minutes of the high-load profile with the corrected model; 1e-7 °C with the thesis's). The estimate and the limits are those of the last model step,
+    at most ``model_step_s`` old; :attr:`T`, :meth:`flush` and :meth:`state_dict` integrate what
+    is pending first.
 
     Args:
         params: per-joint parameters (read at construction; build a new estimator and carry the
@@ -897,16 +929,26 @@ class ThermalEstimator:
         T0: initial temperature [°C], scalar or per joint (None: ambient, the thesis's default
             when no housing reading is available). The lag's heat flow starts at 0: a motor at
             rest, heated by nothing.
+        model_step_s: shortest model step [s] (0: step on every update).
     """
 
     STATE_VERSION = 1
 
-    def __init__(self, params: ThermalParams, T0: ArrayLike | None = None) -> None:
+    def __init__(self, params: ThermalParams, T0: ArrayLike | None = None,
+                 model_step_s: float = DEFAULT_MODEL_STEP_S) -> None:
+        if not model_step_s >= 0:
+            raise ValueError(f"model_step_s must be >= 0, got {model_step_s}")
         self.params = p = params
+        self.model_step_s = float(model_step_s)
         n = len(params.joint_names)
         self._T = np.array(np.broadcast_to(np.asarray(params.T_a if T0 is None else T0, dtype=float), (n,)))
+        self._T.flags.writeable = False
         self._q = np.zeros(n)  # heat flow reaching the node through the winding lag [°C/s]
         self._last_tau = np.zeros(n)
+        self._acc = np.zeros(n)  # ∫tau² dt not yet integrated by the model [N² m² s]
+        self._sq = np.zeros(n)
+        self._pending_s = 0.0
+        self._limits: np.ndarray | None = None
         self._time_s = 0.0
         self._cache_dt = -1.0
         self._lagged = bool(np.any(p.winding_lag_s > 0))
@@ -918,24 +960,28 @@ class ThermalEstimator:
         self._lim_off = p.T_max / p.horizon - p.k_c * p.T_a
         self._inv_kh = 1.0 / p.k_h
         self._cu_off = 1.0 - p.alpha * p.T_a
-        self._c1 = p.alpha * p.winding_ratio / p.k_c  # alpha·rho/k_c of D = 1 - alpha·rho·u/k_c
+        self._c1 = p.alpha * p.winding_ratio / p.k_c  # alpha·rho/k_c: the winding's share of copper
+        self._c1_lag = np.where(p.winding_lag_s > 0, self._c1, 0.0)
+        self._c1_nolag = np.where(p.winding_lag_s > 0, 0.0, self._c1)
+        self._unlagged_ratio = bool(np.any(self._c1_nolag != 0))
 
     @property
     def T(self) -> np.ndarray:
-        """Estimated temperature per joint [°C] (a copy)."""
+        """Estimated temperature per joint [°C] (a copy; pending torque integrated first)."""
+        self.flush()
         return self._T.copy()
 
     @property
     def winding_temperature(self) -> np.ndarray:
         """Winding estimate per joint [°C] (:func:`winding_temperature`; = :attr:`T` without the
-        winding correction, the thesis's one-node motor)."""
+        winding correction, the thesis's one-node motor), at the last model step."""
         p = self.params
         return winding_temperature(self._T, self._q, p.k_c, p.winding_ratio)
 
     @property
     def time_s(self) -> float:
-        """Time integrated so far [s]."""
-        return self._time_s
+        """Time integrated so far [s] (including torque pending for the next model step)."""
+        return self._time_s + self._pending_s
 
     def _discretise(self, dt: float) -> None:
         p = self.params
@@ -948,14 +994,15 @@ class ThermalEstimator:
         self._cache_dt = dt
 
     def update(self, tau: ArrayLike, dt: float) -> np.ndarray:
-        """Integrate one step of measured joint torque.
+        """Integrate one tick of measured joint torque.
 
         Args:
-            tau: measured joint torque per joint [N m], held over the step.
-            dt: step [s], >= 0.
+            tau: measured joint torque per joint [N m], held over the tick.
+            dt: tick [s], >= 0.
 
         Returns:
-            The new temperature estimate [°C] (a new read-only array each call).
+            The temperature estimate [°C] at the last model step (read-only; replaced, never
+            modified, by later steps).
         """
         tau = np.asarray(tau, dtype=float)
         if tau.shape != self._T.shape:
@@ -966,6 +1013,30 @@ class ThermalEstimator:
         if np.count_nonzero(finite) < finite.size:  # (cheaper than finite.all() on 33 values)
             tau = np.where(finite, tau, self._last_tau)
         self._last_tau = tau
+        if self._pending_s == 0.0 and dt >= self.model_step_s:
+            self._step(tau, dt)  # a long tick: step on it directly
+            return self._T
+        sq = np.multiply(tau, tau, out=self._sq)
+        sq *= dt
+        self._acc += sq
+        self._pending_s += dt
+        if self._pending_s >= self.model_step_s:
+            self.flush()
+        return self._T
+
+    def flush(self) -> None:
+        """Step the model over the pending interval, on its RMS torque (same heat as its ticks)."""
+        h = self._pending_s
+        if h <= 0.0:
+            return
+        acc = self._acc
+        acc /= h
+        tau = np.sqrt(acc)
+        self._acc = np.zeros_like(acc)
+        self._pending_s = 0.0
+        self._step(tau, h)
+
+    def _step(self, tau: np.ndarray, dt: float) -> None:
         if dt != self._cache_dt:
             self._discretise(dt)
         p = self.params
@@ -975,9 +1046,13 @@ class ThermalEstimator:
             T += self._kh_phi * (tau * tau)
         elif self._lagged:  # corrected model with the winding lag (corrected_step)
             u = p.k_h * (tau * tau)
-            q_in = u * (p.alpha * self._T + self._cu_off)
+            s = p.alpha * self._T
+            s += self._cu_off
             if self._ratio:
-                q_in /= np.maximum(1.0 - self._c1 * u, _MIN_DENOM)
+                s += self._c1_lag * self._q  # copper at the winding, T + (rho/k_c)·q
+                if self._unlagged_ratio:  # joints without a lag: the closed form, q = q_in
+                    s /= np.maximum(1.0 - self._c1_nolag * u, _MIN_DENOM)
+            q_in = u * s
             d = self._q - q_in
             self._q = q_in + d * self._g
             q_in += d * self._m  # the lag's mean output over the step
@@ -998,14 +1073,20 @@ class ThermalEstimator:
         T.flags.writeable = False
         self._T = T
         self._time_s += dt
-        return T
+        self._limits = None
 
     def torque_limits(self) -> np.ndarray:
-        """τ_max per joint for the current estimate [N m] (Eq. 3.14, bracket clamped at 0).
+        """τ_max per joint for the estimate of the last model step [N m] (Eq. 3.14, bracket
+        clamped at 0; read-only, computed once per model step).
 
-        The same as :func:`torque_limit`, with the constant terms precomputed: it runs every
+        The same as :func:`torque_limit`, with the constant terms precomputed: it is read every
         control tick.
         """
+        if self._limits is None:
+            self._limits = self._compute_limits()
+        return self._limits
+
+    def _compute_limits(self) -> np.ndarray:
         b = self._T * self._lim_slope
         b += self._lim_off
         np.maximum(b, 0.0, out=b)
@@ -1018,10 +1099,16 @@ class ThermalEstimator:
             b /= coef
         else:
             b *= self._inv_kh
-        return np.sqrt(b, out=b)
+        np.sqrt(b, out=b)
+        b.flags.writeable = False
+        return b
 
     def state_dict(self) -> dict[str, Any]:
-        """JSON/YAML-serialisable state for checkpointing (temperatures, heat flow, time, joint order)."""
+        """JSON/YAML-serialisable state for checkpointing (temperatures, heat flow, time, joint order).
+
+        Pending torque is integrated first (:meth:`flush`), so nothing is lost across a restart.
+        """
+        self.flush()
         return {"version": self.STATE_VERSION, "joint_names": list(self.params.joint_names),
                 "T_c": [float(x) for x in self._T], "last_tau_nm": [float(x) for x in self._last_tau],
                 "heat_flow_c_per_s": [float(x) for x in self._q], "time_s": float(self._time_s)}
@@ -1057,6 +1144,9 @@ class ThermalEstimator:
         self._last_tau = np.where(np.isfinite(tau[idx]), tau[idx], 0.0)
         self._q = np.where(np.isfinite(q[idx]), q[idx], 0.0)
         self._time_s = float(state.get("time_s", 0.0))
+        self._acc = np.zeros_like(self._acc)
+        self._pending_s = 0.0
+        self._limits = None
 
 
 # ------------------------------------------------------------------------------------------------
