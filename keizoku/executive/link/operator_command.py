@@ -95,6 +95,26 @@ def _console(client, args) -> int:
                 print(f"not sent: {exc}")
 
 
+def _rerun_view(client, stop) -> None:
+    """The robot's path, pose and proposed footsteps in a Rerun viewer (map frame), at 2 Hz."""
+    import rerun as rr
+
+    rr.init("keizoku_operator", spawn=True)
+    path: list[list[float]] = []
+    while not stop.wait(0.5):
+        s = client.state
+        if s is None:
+            continue
+        rr.set_time("robot_time", duration=float(s.t))
+        if not path or abs(path[-1][0] - s.x) + abs(path[-1][1] - s.y) > 0.02:
+            path.append([s.x, s.y, 0.0])
+        rr.log("map/robot/path", rr.LineStrips3D([path]))
+        rr.log("map/robot/base", rr.Points3D([[s.x, s.y, s.z]], radii=0.08))
+        p = client.proposal
+        rr.log("map/proposal/footsteps", rr.Points3D([[x, y, 0.0] for x, y, _ in p.footsteps], radii=0.04)
+               if p is not None and p.footsteps else rr.Clear(recursive=False))
+
+
 def run(args: argparse.Namespace) -> int:
     from keizoku.executive.link.envelope import load_key, make_key
     from keizoku.executive.link.operator import OperatorClient
@@ -106,6 +126,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--connect ENDPOINT is required (e.g. tcp/127.0.0.1:7447)")
     key = load_key(args.key_file)
     client = OperatorClient(key, args.connect, robot=args.name, operator=args.operator)
+    stop_view = None
+    if args.rerun:
+        import threading
+
+        stop_view = threading.Event()
+        threading.Thread(target=_rerun_view, args=(client, stop_view), daemon=True).start()
     try:
         if args.script or args.command:
             lines = list(args.command)
@@ -117,4 +143,6 @@ def run(args: argparse.Namespace) -> int:
             return _run_script(client, sys.stdin.read().splitlines(), args.timeout)
         return _console(client, args)
     finally:
+        if stop_view is not None:
+            stop_view.set()
         client.close()

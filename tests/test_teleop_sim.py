@@ -1,0 +1,134 @@
+"""The supervisor on the simulated robot, in process and across two processes over Zenoh on loopback."""
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from keizoku.executive.loader import load_mission
+from keizoku.executive.runner import Runner
+from keizoku.executive.teleop.lifecycle import CommandState
+from keizoku.executive.teleop.supervisor import Supervisor
+from keizoku.sim.backend import SimBackend
+
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("teleop")]
+
+
+def _until(runner, pred, seconds):
+    t_end = runner.now + seconds
+    while runner.now < t_end and not pred():
+        runner.step()
+    return pred()
+
+
+@pytest.fixture
+def teleop():
+    sup = Supervisor(load_mission("walk_to_goal"), autonomy="high")
+    runner = Runner(sup.build_mission(), backend=SimBackend(scene="flat", seed=0, lidar=False, camera=False))
+    yield sup, runner
+    runner.close()
+
+
+def test_operator_commands_on_the_supervisor(teleop):
+    sup, r = teleop
+    book = sup.book
+
+    def final(cid):
+        return cid in book.records and book.records[cid].state.final
+
+    # at autonomy high the mission's next task is proposed, not started
+    assert _until(r, lambda: sup.proposal is not None, 10)
+    assert sup.proposal.kind == "task_transition" and sup.task is None
+    # a motion command walks (its footstep plan needs only 'high')
+    x0 = sup._stance_in_map()[0]
+    sup.submit(1, "forward 0.6 m")
+    assert _until(r, lambda: final(1), 20) and book.records[1].state is CommandState.FINISHED
+    assert sup._stance_in_map()[0] - x0 == pytest.approx(0.6, abs=0.03)
+    # bad text and a motion while another motion runs are rejected with their reasons
+    sup.submit(2, "fly away")
+    sup.submit(3, "forward 2 m")
+    sup.submit(4, "left a bit")
+    _until(r, lambda: final(2) and final(4), 1.0)
+    assert book.records[2].state is CommandState.REJECTED and "unknown command" in book.records[2].reason
+    assert book.records[4].state is CommandState.REJECTED and "busy with 'forward 2 m'" in book.records[4].reason
+    # stop: handed to the controller in the tick it is processed, at rest within about a step
+    assert _until(r, lambda: r.controller.gait.walking, 3.0)
+    _until(r, lambda: False, 1.0)
+    sup.submit(5, "stop")
+    ticks_before = sup.ticks
+    assert _until(r, lambda: 5 in sup.stop_handled_at, 0.2)
+    tick, t_stop = sup.stop_handled_at[5]
+    assert tick == ticks_before + 1  # the first executive tick after it arrived
+    assert book.records[3].state is CommandState.FAILED and book.records[3].reason == "stopped by the operator"
+    assert _until(r, lambda: final(5), 5.0) and book.records[5].state is CommandState.FINISHED
+    assert not sup.controller.fallen
+    # autonomy low: the footstep plan is proposed and runs only once accepted; a rejection fails it
+    sup.submit(6, "autonomy low")
+    sup.submit(7, "back 0.3 m")
+    assert _until(r, lambda: sup.proposal is not None and sup.proposal.kind == "footstep_plan", 2.0)
+    assert len(sup.proposal.footsteps) >= 2 and not r.controller.gait.walking
+    sup.submit(8, "reject")
+    assert _until(r, lambda: final(7), 2.0)
+    assert book.records[7].state is CommandState.FAILED and "rejected" in book.records[7].reason
+    sup.submit(9, "back 0.3 m")
+    assert _until(r, lambda: sup.proposal is not None and sup.proposal.kind == "footstep_plan", 2.0)
+    sup.submit(10, "accept")
+    assert _until(r, lambda: final(9), 15.0) and book.records[9].state is CommandState.FINISHED
+    # abort ends the run
+    sup.submit(11, "abort")
+    assert _until(r, lambda: r.done, 10.0)
+    s = r.summary()
+    assert not s.success and "aborted by the operator" in s.failure_reason
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_robot_and_operator_in_two_processes(tmp_path):
+    from keizoku.executive.link.envelope import load_key, make_key
+    from keizoku.executive.link.operator import OperatorClient
+
+    key_file = make_key(tmp_path / "link.key")
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    robot = subprocess.Popen(
+        [sys.executable, "-m", "keizoku.cli", "robot", "--mission", "walk_to_goal", "--listen", ep,
+         "--key-file", str(key_file), "--scene", "flat", "--no-sensors", "--stepped",
+         "--summary", str(tmp_path / "s.json")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
+    client = None
+    try:
+        assert "listening on" in robot.stdout.readline()
+        client = OperatorClient(load_key(key_file), ep)
+        client.wait_for(lambda c: c.state is not None and c.state.controller == "standing", 120)
+        cid = client.send("forward 0.4 m")
+        seen = client.wait(cid, timeout=120)
+        assert seen.state == "finished", seen
+        assert client.state.x == pytest.approx(0.4, abs=0.05)
+        # a replayed and a forged envelope are refused, with reasons, and change nothing
+        client.send_raw(client.last_envelope)
+        forged = bytearray(client.signer.sign("forward 1 m")[1])
+        forged[-1] ^= 0x01
+        client.send_raw(bytes(forged))
+        client.wait_for(lambda c: len(c.refusals) >= 2, 30)
+        reasons = " ".join(r for _, _, r in client.refusals)
+        assert "replayed" in reasons and "forged" in reasons
+        assert client.commands[cid].state == "finished"
+        assert not client.state.flags & {"walking"}
+        cid = client.send("abort")
+        assert client.wait(cid, timeout=60).state == "finished"
+        out, _ = robot.communicate(timeout=120)
+        assert "2 envelopes refused" in out
+        peak = float(out.split("peak ")[1].split(" bit/s")[0])
+        assert 0 < peak <= 9600
+    finally:
+        if client is not None:
+            client.close()
+        if robot.poll() is None:
+            robot.kill()
