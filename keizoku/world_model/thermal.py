@@ -10,8 +10,8 @@ coefficient K_c [1/s] (1/k_c is the thermal time constant). From the estimate it
 torque that keeps the temperature under ``T_max`` over a look-ahead horizon (Eq. 3.14), which the
 control layer's torque limiter (``keizoku.control.torque_limiter``) enforces.
 
-**Two documented corrections of the heat input** (both optional per joint class; all zero is
-exactly the thesis's model). The node and its cooling, Eq. 3.4, and the limit's form, Eq. 3.14,
+**Documented corrections of the heat input** (three parameters per joint class, each optional;
+all zero is exactly the thesis's model). The node and its cooling, Eq. 3.4, and the limit's form, Eq. 3.14,
 stay; only the heat term of Eq. 3.2, Q_g = R_e·I²·Δt, is made more faithful to the three-part
 motor of Fig. 3.3 (left) that the thesis simplified away::
 
@@ -23,7 +23,7 @@ motor of Fig. 3.3 (left) that the thesis simplified away::
 * ``alpha`` [1/K]: copper resistance rises ≈ 0.39 %/K, so a motor at 100 °C heats ≈ 30 % faster per
   N m² than at 25 °C. The thesis's one-coefficient model matched its thermocouple within ≈ 1 °C at
   a 24 °C rise; over a swing from ambient to T_max a single k_h cannot (measured against the
-  simulator's plant: 7.3 °C with the thesis's model).
+  simulator's plant over the 30-minute benchmark: 7-9 °C with the thesis's model).
 * ``winding_ratio`` (rho): the copper sits in the winding, which runs above the housing by the
   winding-to-housing resistance times the heat it passes on: rho = R_wh/R_ha, the winding's
   steady rise over the node's. With alpha alone (copper at the node temperature) the error stays
@@ -31,17 +31,18 @@ motor of Fig. 3.3 (left) that the thesis simplified away::
   catches up.
 * ``winding_lag_s``: heat made in the winding reaches the node through the winding's own thermal
   time constant (C_w·R_wh, a few seconds), and the winding's excess builds up and decays with
-  it; without the lag the node responds too early to every load step (≈ 1 °C of error over the
-  benchmark profile), and with the winding excess taken as instantaneous rather than lagged the
-  copper term overshoots every load step (0.3-0.8 °C, depending on the profile's seed).
+  it; without the lag the node responds too early to every load step (≈ 1.4 °C of error over
+  the benchmark profile), and with the winding excess taken as instantaneous rather than lagged
+  the copper term overshoots every load step (0.26-0.82 °C over the benchmark's seeds 0-4).
 
 All three are identified from heating and cooling runs (:func:`identify_corrected`, Eqs. 3.5-3.10
 extended: the cooling curve's fast start gives the lag, the heating curve's slower decay than the
 cooling curve's gives alpha, a second heating load separates rho from k_h), so nothing is taken from
 the simulator's plant. With them the identified estimator tracks the plant's housing within
-≈ 0.2-0.3 °C over the 30-minute benchmark (``keizoku bench thermal``); the correction is what
-identification (``keizoku identify thermal``) writes by default, ``--thesis-model`` fits k_h and
-k_c alone. The limit (Eq. 3.14) keeps the thesis's form with the heat coefficient at the estimated
+0.10-0.19 °C over the 30-minute benchmark (``keizoku bench thermal``, seeds 0-4); the
+correction is what identification (``keizoku identify thermal``) writes by default,
+``--thesis-model`` fits k_h and k_c alone. (The robot's parameter file as committed still holds
+the thesis-derived priors, corrections 0, until the tool is run on it.) The limit (Eq. 3.14) keeps the thesis's form with the heat coefficient at the estimated
 temperature (:func:`torque_limit`); the winding lag (seconds) is ignored against the 120 s horizon.
 
 Layout: pure functions over numpy arrays (vectorised over joints; no Python loop over joints on the
