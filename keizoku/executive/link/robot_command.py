@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--outdoor", action="store_true", help="broadband always up (indoors: bursts every 30 s)")
     parser.add_argument("--max-seconds", type=float, default=None, help="end the run after this much sim time")
     parser.add_argument("--summary", default=None, metavar="FILE.json")
+    parser.add_argument("--events", default=None, metavar="FILE.json",
+                        help="write the link's figures at exit (stop wall times, channel peaks, refusals)")
     parser.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -64,6 +66,15 @@ def run(args: argparse.Namespace) -> int:
         runner.close()
     if args.summary:
         summary.write(args.summary)
+    if args.events:
+        import json
+        from pathlib import Path
+
+        Path(args.events).write_text(json.dumps({
+            "stops": {str(k): v for k, v in sup.stop_walls.items()},
+            "downlink_peak_bit_per_s": link.downlink.peak_bits_per_s(),
+            "uplink_peak_bit_per_s": link.uplink.peak_bits_per_s(),
+            "frames_sent": link.frames_sent, "refused": link.refused}, indent=1))
     print(summary.line() + f"; link: {link.frames_sent} frames, peak {link.downlink.peak_bits_per_s():.0f} bit/s, "
           f"{len(link.refused)} envelopes refused", flush=True)
     return 0 if summary.success else 1

@@ -30,6 +30,7 @@ import enum
 import logging
 import math
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -157,6 +158,7 @@ class Supervisor:
         self.now = 0.0
         self.ticks = 0
         self.stop_handled_at: dict[int, tuple[int, float]] = {}  # cid -> (tick, sim time) of controller.stop
+        self.stop_walls: dict[int, dict[str, float]] = {}  # cid -> wall times: handled, at rest (benchmarks)
 
     # --- building ------------------------------------------------------------------------------
     def build_mission(self) -> Mission:
@@ -313,6 +315,7 @@ class Supervisor:
     def _stop(self, rec: CommandRecord, keep_task: bool) -> None:
         self.controller.stop()  # handed to the controller in this executive tick
         self.stop_handled_at[rec.id] = (self.ticks, self.now)
+        self.stop_walls[rec.id] = {"handled": time.time()}
         self.book.set(rec.id, CommandState.STARTED, self.now)
         self._halt_slots("stopped by the operator", keep_task=keep_task)
         self.book.set(rec.id, CommandState.RUNNING, self.now, "stopping at the end of the step")
@@ -433,6 +436,9 @@ class Supervisor:
         for cid in list(self._stops):
             if ctrl.at_rest():
                 self.book.set(cid, CommandState.FINISHED, self.now, "at rest")
+                if cid in self.stop_walls:
+                    self.stop_walls[cid]["rest"] = time.time()
+                    self.stop_walls[cid]["rest_sim_s"] = self.now - self.stop_handled_at[cid][1]
                 self._stops.remove(cid)
         for attr in ("task", "motion", "head"):
             slot = getattr(self, attr)
