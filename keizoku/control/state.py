@@ -80,7 +80,7 @@ class StateEstimator:
         vcx, vcy, vcz = d.vcom[0].tolist()
         R_tilt_np = d.oMi[1].rotation
         Rt = R_tilt_np.tolist()
-        gx, gy, gz = (float(x) for x in gyro)
+        gx, gy, gz = gyro.tolist() if isinstance(gyro, np.ndarray) else (float(x) for x in gyro)
         # The gyro measures the pelvis rate in its own frame; the FK frame is the pelvis tilted.
         wx = Rt[0][0] * gx + Rt[0][1] * gy + Rt[0][2] * gz
         wy = Rt[1][0] * gx + Rt[1][1] * gy + Rt[1][2] * gz
@@ -175,7 +175,7 @@ class StateEstimator:
 
 def tilt_quaternion(q_xyzw) -> tuple[float, float, float, float]:
     """The orientation ``q`` (xyzw) with its yaw removed: conj(q_yaw) * q."""
-    x, y, z, w = (float(c) for c in q_xyzw)
+    x, y, z, w = q_xyzw.tolist() if isinstance(q_xyzw, np.ndarray) else (float(c) for c in q_xyzw)
     yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
     sz, cz = math.sin(yaw / 2), math.cos(yaw / 2)
     # conj(0, 0, sz, cz) * (x, y, z, w)

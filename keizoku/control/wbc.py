@@ -377,17 +377,23 @@ class WholeBodyController:
     def _publish(self, now: float, measured: MeasuredState | None, t_start: float,
                  g: GaitTargets | None = None) -> ControlStatus:
         T = np.array(self.robot.get_T_world_fbase())
-        P = self._prev_base
-        # Base velocity of the commanded model, in the base frame (the gait's target velocity).
-        R = T[:3, :3]
-        v = R.T @ (T[:3, 3] - P[:3, 3]) / self.dt
-        dR = P[:3, :3].T @ R
-        w = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / (2 * self.dt)
+        R, P = T[:3].tolist(), self._prev_base[:3].tolist()
+        # Base velocity of the commanded model, in the base frame (the gait's target velocity):
+        # v = R^T (p - p_prev) / dt, w = vee(dR - dR^T) / (2 dt) with dR = R_prev^T R (in floats:
+        # a dozen numpy calls on 3x3 arrays cost more than the arithmetic).
+        dp = [R[k][3] - P[k][3] for k in range(3)]
+        v = [(R[0][j] * dp[0] + R[1][j] * dp[1] + R[2][j] * dp[2]) / self.dt for j in range(3)]
+
+        def dR(i: int, j: int) -> float:
+            return P[0][i] * R[0][j] + P[1][i] * R[1][j] + P[2][i] * R[2][j]
+
+        w = [(dR(2, 1) - dR(1, 2)) / (2 * self.dt), (dR(0, 2) - dR(2, 0)) / (2 * self.dt),
+             (dR(1, 0) - dR(0, 1)) / (2 * self.dt)]
         self._prev_base = T
         self.status = ControlStatus(
             stamp=now, state=self.state, fall_reason=self.fall_reason,
             support=g.support if g is not None else "both",
-            target_base_velocity=np.concatenate([v, w]), target_waist_height=float(T[2, 3]),
+            target_base_velocity=np.array(v + w), target_waist_height=R[2][3],
             target_base_pose=T, measured=measured, remaining_footsteps=len(self.gait.remaining_footsteps()),
             tick_seconds=time.perf_counter() - t_start)
         return self.status
