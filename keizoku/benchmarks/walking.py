@@ -49,7 +49,8 @@ class WalkResult:
     end_yaw_error_deg: float
     sim_seconds: float
     wall_seconds: float
-    tick_us: list[float] = field(default_factory=list)
+    tick_us: list[float] = field(default_factory=list)  # controller tick, wall clock
+    tick_cpu_us: list[float] = field(default_factory=list)  # the same ticks, process time
 
     @property
     def max_landing_error_m(self) -> float:
@@ -116,10 +117,18 @@ def make_robot(scene: str = "flat", seed: int = 0, sensors: bool = False,
 
 
 def step(sim: SimBackend, wbc: WholeBodyController, seconds: float,
-         on_tick: Callable[[], None] | None = None, ticks_us: list | None = None) -> bool:
-    """Run controller + simulator for ``seconds``; False as soon as the robot falls."""
+         on_tick: Callable[[], None] | None = None, ticks_us: list | None = None,
+         ticks_cpu_us: list | None = None) -> bool:
+    """Run controller + simulator for ``seconds``; False as soon as the robot falls.
+
+    ``ticks_us`` collects each controller tick's wall time, ``ticks_cpu_us`` its process time
+    (what a shared, loaded machine does not inflate by other processes' turns).
+    """
     for _ in range(int(round(seconds / sim.control_period))):
+        c0 = time.process_time() if ticks_cpu_us is not None else 0.0
         status = wbc.tick()
+        if ticks_cpu_us is not None:
+            ticks_cpu_us.append((time.process_time() - c0) * 1e6)
         sim.tick()
         if ticks_us is not None:
             ticks_us.append(status.tick_seconds * 1e6)
@@ -146,6 +155,7 @@ def walk_trial(footsteps_fn: Callable[[Footstep, Footstep], Sequence[Footstep]],
     landings: list[Landing] = []
     seen = [len(wbc.gait.landed)]
     ticks: list[float] = []
+    ticks_cpu: list[float] = []
 
     previous = {"left": left, "right": right}
 
@@ -162,9 +172,9 @@ def walk_trial(footsteps_fn: Callable[[Footstep, Footstep], Sequence[Footstep]],
     budget = 4.0 + 1.2 * len(footsteps) * wbc.params.gait.single_support_duration * (1 + wbc.params.gait.double_support_ratio)
     elapsed = 0.0
     while ok and wbc.gait.walking and elapsed < budget:
-        ok = step(sim, wbc, 0.5, on_tick, ticks)
+        ok = step(sim, wbc, 0.5, on_tick, ticks, ticks_cpu)
         elapsed += 0.5
-    ok = ok and step(sim, wbc, after_s, on_tick, ticks)
+    ok = ok and step(sim, wbc, after_s, on_tick, ticks, ticks_cpu)
     wall = time.perf_counter() - t0
     a, b = footsteps[-1], footsteps[-2]
     end_w, end_yaw = scorer.to_world((a.x + b.x) / 2, (a.y + b.y) / 2, (a.z + b.z) / 2, a.yaw)
@@ -174,7 +184,7 @@ def walk_trial(footsteps_fn: Callable[[Footstep, Footstep], Sequence[Footstep]],
         fell=not ok or sim.fell(), fall_reason=wbc.fall_reason, landings=landings,
         end_error_m=float(np.linalg.norm(((pl + pr) / 2)[:2] - end_w[:2])),
         end_yaw_error_deg=math.degrees((yaw_now - end_yaw + math.pi) % (2 * math.pi) - math.pi),
-        sim_seconds=sim.time, wall_seconds=wall, tick_us=ticks)
+        sim_seconds=sim.time, wall_seconds=wall, tick_us=ticks, tick_cpu_us=ticks_cpu)
 
 
 def towards(dx: float, dy: float = 0.0, dyaw: float = 0.0, **kw) -> Callable[[Footstep, Footstep], list[Footstep]]:
@@ -191,9 +201,12 @@ def bench_walk(distance: float = 10.0, seed: int = 0, scene: str = "flat") -> di
     """``keizoku bench walk``: 10 m with every sensor on (lidar and cameras rendering)."""
     result = walk_trial(towards(distance), scene=scene, seed=seed, sensors=True)
     ticks = np.array(result.tick_us) if result.tick_us else np.zeros(1)
+    cpu = np.array(result.tick_cpu_us) if result.tick_cpu_us else np.zeros(1)
     return {
         "real_time_factor": result.real_time_factor,
         "control_tick_us": {"mean": float(ticks.mean()), "p99": float(np.percentile(ticks, 99))},
+        # The same ticks in process time: comparable across machine load (the wall figure is not).
+        "control_tick_cpu_us": {"mean": float(cpu.mean()), "p99": float(np.percentile(cpu, 99))},
         "max_landing_error_m": result.max_landing_error_m,
         "max_step_error_m": result.max_step_error_m,
         "fell": result.fell,
