@@ -4,7 +4,8 @@
 the seed) and records, per trial: ``success``, ``reason``, ``time_s`` (mission time),
 ``stop_time_s`` (time no locomotion or manipulation skill made progress, thesis ch. 2 §3) and
 ``valve_stance_error`` (``{"xy_m", "yaw_deg"}``: where the robot really stood when it began to
-turn the valve against where the stance planner meant it to stand relative to the *true* valve,
+turn the valve against where the stance planner (``turn_valve.valve_stance``) meant it to stand
+relative to the *true* valve,
 thesis ch. 6 §3.2; null when the mission never reached the valve). Options: ``style``
 (``during``/``stop``), ``localization`` (``fused``/``gait``), ``max_seconds``.
 
@@ -66,9 +67,6 @@ def mission_trial(seed: int, options: dict[str, Any]) -> dict[str, Any]:
                     max_seconds=options.get("max_seconds"))
     stance: dict[str, float] | None = None
     valve_nodes = [n for n in runner.tree.nodes if isinstance(n, SkillBehaviour) and n.name == VALVE_SKILL_NODE]
-    standoff = None
-    if valve_nodes:
-        standoff = getattr(valve_nodes[0], "stance_distance", None) or valve_nodes[0].params.get("stance_distance")
 
     def score_stance(r: Runner) -> None:
         nonlocal stance
@@ -78,12 +76,13 @@ def mission_trial(seed: int, options: dict[str, Any]) -> dict[str, Any]:
 
         if valve_nodes[0].status is not Status.RUNNING:
             return
+        from keizoku.skills.turn_valve import valve_stance
+
         valve = _true_valve(r.backend)
-        if valve is None or standoff is None:
+        if valve is None:
             stance = {"xy_m": float("nan"), "yaw_deg": float("nan")}
             return
-        vx, vy, vyaw = valve
-        want = (vx - standoff * math.cos(vyaw), vy - standoff * math.sin(vyaw), vyaw)
+        want = valve_stance(valve, valve_nodes[0].params.get("hand", "right"))  # the stance meant, on the true valve
         sx, sy, syaw = _true_stance(r.backend)
         stance = {"xy_m": math.hypot(sx - want[0], sy - want[1]),
                   "yaw_deg": abs(math.degrees(_wrap(syaw - want[2])))}

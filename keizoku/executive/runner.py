@@ -126,8 +126,10 @@ class Runner:
         skills: the skill registry (default: discovered from entry points and KEIZOKU_SKILL_PATH).
         default_estimators: add the world model's estimators: always the joint-temperature
             estimator; and, when the runner builds a simulator with its sensors on, localization
-            (particle filter + visual odometry + virtual-scan SLAM) and the accumulated map, in
-            that order (the map places scans with the pose localization just wrote).
+            (particle filter + visual odometry + virtual-scan SLAM), the accumulated map and the
+            recognisers of the mission's ``TARGETS`` (door, valve, box; all by default), in that
+            order (the map places scans with the pose localization just wrote; the recognisers
+            read the map).
         localization: ``fused`` (the default estimators above) or ``gait``: no localization
             estimator, so skills plan on the gait generator's odometry alone (the thesis's
             feed-forward baseline, ch. 6 §3.2).
@@ -223,6 +225,15 @@ class Runner:
             self.add_estimator(LocalizationNode(config=LocalizationConfig(seed=self.seed)))
         if with_sensors:
             self.add_estimator(MapBuilder())
+            from keizoku.skills.recognition import recognition_estimators
+
+            for est in recognition_estimators(self.recognised_targets()):
+                self.add_estimator(est)
+
+    def recognised_targets(self) -> tuple[str, ...] | None:
+        """The targets the mission needs recognised: its ``TARGETS`` (Python trees), else all."""
+        targets = getattr(self.mission.module, "TARGETS", None) if self.mission.module is not None else None
+        return tuple(targets) if targets is not None else None
 
     def _track_new_node(self, node: Any) -> None:
         if isinstance(node, SkillBehaviour) and node.skill.category in PROGRESS_CATEGORIES:

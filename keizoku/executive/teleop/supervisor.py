@@ -166,7 +166,8 @@ class Supervisor:
         return Mission(name=f"{self.mission.name}/teleop", path=self.mission.path, kind="python",
                        description=f"{self.mission.name} under operator commands", scene=self.mission.scene,
                        max_seconds=max(self.mission.max_seconds, 3600.0),
-                       module=type("TeleopTree", (), {"build_tree": staticmethod(self.build_root)}),
+                       module=type("TeleopTree", (), {"build_tree": staticmethod(self.build_root),
+                                                      "TARGETS": getattr(self.mission.module, "TARGETS", None)}),
                        skills=self.mission.skills)
 
     def build_root(self, context: MissionContext) -> py_trees.behaviour.Behaviour:

@@ -1,0 +1,39 @@
+"""Walk over the step and turn the valve on the wall beyond it (scene step_valve).
+
+The valve-stance experiment (thesis ch. 6 §3.2) runs on it: the stance error where the turn
+begins, with fused localization against gait-generator odometry alone. Building blocks:
+``keizoku/trees/_drc.py``.
+"""
+
+import py_trees
+
+from keizoku.executive.behaviours import FallGuard
+from keizoku.trees import _drc
+
+SCENE = "step_valve"
+MAX_SECONDS = 300.0
+TARGETS = ("valve",)
+VALVE_HINT = (4.7, 0.0, 1.1)
+TASK_ORDER = [("turn valve", {})]
+
+
+def _valve(context):
+    from keizoku.skills.turn_valve import ValveStance
+
+    approach = context.approach("approach_valve", target="valve", planner=ValveStance(hand="right"),
+                                initial_goal=(VALVE_HINT[0] - 1.5, VALVE_HINT[1], 0.0))
+    look = context.skill("look_at", name="approach_valve/look", target=VALVE_HINT, hold=True)
+    looking = py_trees.composites.Parallel(
+        name="approach_valve_looking",
+        policy=py_trees.common.ParallelPolicy.SuccessOnSelected(children=[approach], synchronise=False),
+        children=[approach, look])
+    turn = context.skill("turn_valve", name="turn_valve", target="valve", turns=1.0, hand="right")
+    return py_trees.composites.Sequence(name="valve", memory=True, children=[looking, turn])
+
+
+def build_tree(context):
+    return FallGuard(name="step_valve_guard", child=_valve(context), context=context.skill_context)
+
+
+def build_tasks(context):
+    return {"turn valve": lambda: _valve(context), "go to": lambda target: _drc.go_to(context, target)}
