@@ -22,7 +22,14 @@ from keizoku.executive import Mission, Runner
 from keizoku.sim.backend import SimBackend
 from keizoku.sim.scenes import valve_turns
 from keizoku.skills.manipulation import (
-    AngleTracker, angle_about_axis, arc_path, frame_from_axes, rotate_about_axis, sensor_in_palm, standoff)
+    AngleTracker,
+    angle_about_axis,
+    arc_path,
+    frame_from_axes,
+    rotate_about_axis,
+    sensor_in_palm,
+    standoff,
+)
 from keizoku.skills.turn_valve import ValveModel, ValveStance, valve_stance
 from keizoku.world_model.estimator import Estimator
 from keizoku.world_model.types import Target, matrix_to_pose6
@@ -84,17 +91,17 @@ class ValveStandIn(Estimator):
         world.write("targets", targets, frame.stamp)
 
 
-def valve_run(seed: int, offset=(0.0, 0.0, 0.0), turns: float = 1.0, hand: str = "right",
-              max_seconds: float = 90.0):
-    """Approach the valve (recognise-while-moving on the stand-in's target, the skill's stance) and
-    turn it. Returns (runner, summary, turn_valve node, stand-in)."""
+def valve_runner(seed: int, offset=(0.0, 0.0, 0.0), turns: float = 1.0, hand: str = "right",
+                 direction: str = "ccw", max_seconds: float = 90.0):
+    """A runner that approaches the valve (recognise-while-moving on the stand-in's target, to the
+    skill's stance) and turns it. Returns (runner, turn_valve node, stand-in)."""
     sim = SimBackend("valve", seed, lidar=False, camera=False)
     nodes = {}
 
     def build(ctx):
         approach = ctx.approach(name="approach_valve", target="valve", planner=ValveStance(hand), latency=0.3,
                                 initial_goal=(1.6, 0.0, 0.0))
-        turn = ctx.skill("turn_valve", name="turn_valve", turns=turns, hand=hand)
+        turn = ctx.skill("turn_valve", name="turn_valve", turns=turns, hand=hand, direction=direction)
         nodes["turn"] = turn
         return py_trees.composites.Sequence(name="valve", memory=True, children=[approach, turn])
 
@@ -102,8 +109,13 @@ def valve_run(seed: int, offset=(0.0, 0.0, 0.0), turns: float = 1.0, hand: str =
                     default_estimators=False)
     stand_in = ValveStandIn(sim, seed, offset)
     runner.add_estimator(stand_in)
-    summary = runner.run()
-    return runner, summary, nodes["turn"], stand_in
+    return runner, nodes["turn"], stand_in
+
+
+def valve_run(seed: int, **kwargs):
+    """:func:`valve_runner` run to the end: (runner, summary, turn_valve node, stand-in)."""
+    runner, node, stand_in = valve_runner(seed, **kwargs)
+    return runner, runner.run(), node, stand_in
 
 
 # --- geometry (fast) ------------------------------------------------------------------------------
@@ -141,7 +153,7 @@ def test_arc_and_angle_helpers():
 # --- on the simulator (slow) ----------------------------------------------------------------------
 @pytest.mark.slow
 def test_turns_the_valve_a_full_turn_without_falling():
-    runner, summary, node, stand_in = valve_run(seed=0)
+    runner, summary, node, _ = valve_run(0)
     sim = runner.backend
     turns = valve_turns(sim.model, sim.data, sim.scene)  # ground truth: scoring only
     assert summary.success, (summary.failure_reason, node.strokes)
@@ -156,7 +168,7 @@ def test_turns_the_valve_a_full_turn_without_falling():
 @pytest.mark.slow
 def test_a_missed_grasp_is_detected_retried_and_reported():
     # A recognition 10 cm off along the wheel's vertical: the palm closes on air twice.
-    runner, summary, node, stand_in = valve_run(seed=1, offset=(0.0, 0.0, 0.10))
+    runner, summary, node, _ = valve_run(1, offset=(0.0, 0.0, 0.10))
     sim = runner.backend
     assert not summary.success
     assert node.status is S.FAILURE
@@ -164,3 +176,18 @@ def test_a_missed_grasp_is_detected_retried_and_reported():
     assert len(node.misses) == 2 and node.turned == 0.0
     assert abs(valve_turns(sim.model, sim.data, sim.scene)) < 0.05  # it did not claim a turn it did not make
     assert not sim.fell()
+
+
+@pytest.mark.slow
+def test_an_operator_stop_mid_stroke_lets_go_of_the_rim_and_stands():
+    runner, node, _ = valve_runner(2)
+    assert runner.run_until(lambda r: getattr(node, "stage", None) == "turn" and r.now - node._t > 1.0, timeout=60.0)
+    sim = runner.backend
+    assert sim.read().hand_state["right"] == "holding"
+    runner.request_stop("operator stop")
+    summary = runner.run()
+    assert not summary.success and node.reason == "halted"
+    assert sim.read().hand_state["right"] == "open" and not sim.fell()
+    assert not runner.controller.hands.active("right")  # the arm is back under its rest posture
+    palm = sim.data.site_xpos[sim.model.site("right_palm").id]
+    assert palm[0] < sim.scene.params["valve_x"] - 0.1  # well clear of the wheel

@@ -90,7 +90,7 @@ def arc_path(T_start: np.ndarray, centre: Sequence[float], axis: Sequence[float]
     """Waypoints sweeping ``T_start`` by ``angle`` about the axis, at most ``max_step`` apart.
 
     The controller interpolates each segment linearly (position) and geodesically (rotation);
-    10 deg steps on a 0.2 m radius keep the chord within 1.5 mm of the arc.
+    10 deg steps on a 0.2 m radius keep the chord within 1 mm of the arc.
     """
     n = max(1, int(math.ceil(abs(angle) / max_step)))
     return [rotate_about_axis(T_start, centre, axis, angle * k / n) for k in range(1, n + 1)]
@@ -128,7 +128,7 @@ class AngleTracker:
         return self.angle
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def sensor_in_palm(side: str) -> tuple[float, float, float]:
     """Position of the wrist F/T sensor frame (URDF ``*_hand``) in the palm frame [m].
 

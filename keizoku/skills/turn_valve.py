@@ -45,10 +45,29 @@ import numpy as np
 
 from keizoku.control.footsteps import footsteps_towards
 from keizoku.skills.base import (
-    Category, Parameter, Phase, Skill, SkillBehaviour, Status, controller_ready, upright, wrap_angle)
+    Category,
+    Parameter,
+    Phase,
+    Skill,
+    SkillBehaviour,
+    Status,
+    controller_ready,
+    upright,
+    wrap_angle,
+)
 from keizoku.skills.manipulation import (
-    AngleTracker, GraspParams, ReachGrasp, angle_about_axis, arc_path, fit_circle, frame_from_axes,
-    moment_about_axis, rotate_about_axis, sensor_position, standoff)
+    AngleTracker,
+    GraspParams,
+    ReachGrasp,
+    angle_about_axis,
+    arc_path,
+    fit_circle,
+    frame_from_axes,
+    moment_about_axis,
+    rotate_about_axis,
+    sensor_position,
+    standoff,
+)
 from keizoku.skills.walk import stance_of
 from keizoku.world_model.types import pose6_to_matrix
 
@@ -182,6 +201,8 @@ class TurnValveBehaviour(SkillBehaviour):
         self._T_recognised: np.ndarray | None = None
         self._fit_offset: np.ndarray | None = None
         self.centre_fits: list[dict] = []
+        self.grasps: list[dict] = []
+        self._halting: str | None = None
 
     # --- helpers ---------------------------------------------------------------------------------
     @property
@@ -320,6 +341,9 @@ class TurnValveBehaviour(SkillBehaviour):
         status = self._grasp.update(self.now)
         if status is Status.RUNNING:
             return status
+        o = self._grasp.outcome
+        self.grasps.append({"alpha_deg": math.degrees(self._alpha), "hand": o.hand_state, "tug_n": o.tug_force,
+                            "contact_n": o.contact_force, "ok": status is Status.SUCCESS})
         if status is Status.SUCCESS:
             self.retries = 0
             return self._begin_stroke()
@@ -517,17 +541,32 @@ class TurnValveBehaviour(SkillBehaviour):
         self.controller.release_hand_target(self.side)
 
     def halt(self) -> None:
+        """Stop safely: a walk finishes its step; a hand at the wheel opens and backs off along the
+        axis before the arm goes to rest (``at_rest`` sequences it), so it does not drag the rim."""
         c = self.controller
-        if self.stage == "walk" and c.walking:
+        self._halting = None
+        if c.walking:
             c.stop()
             return
-        if self.stage not in ("idle", "walk", "crouch"):
-            self._rest_arm()
-        if not c.walking:
-            c.go_to_posture("stand")
+        if self.stage in ("idle", "walk", "crouch", "stand", "failing"):
+            self._halting = "rest"
+            return
+        c.release(self.side)
+        c.move_hand(self.side, standoff(c.palm_pose(self.side, "gait"), FINAL_STANDOFF - 0.05), RETRACT_S)
+        self._halting = "retract"
 
     def at_rest(self) -> bool:
-        return self.controller.at_rest() and self.controller.hand_done(self.side)
+        c = self.controller
+        if getattr(self, "_halting", None) == "retract":
+            if not c.hand_done(self.side):
+                return False
+            self._halting = "rest"
+        if getattr(self, "_halting", None) == "rest":
+            self._rest_arm()
+            if not c.walking:
+                c.go_to_posture("stand")
+            self._halting = None
+        return c.at_rest() and c.hand_done(self.side)
 
     def making_progress(self) -> bool:
         return self.phase is Phase.ACTIVE and self.stage not in ("idle", "failing")
