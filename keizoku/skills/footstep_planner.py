@@ -106,7 +106,7 @@ class PlannerParams:
     goal_yaw: float = 0.02
     max_expansions: int = 6000
     time_limit: float = 1.5
-    standing_margin: float = 0.05
+    standing_margin: float = 0.30
     lattice_xy: float = 0.04
     lattice_yaw: float = 2 * math.pi / 48
     heuristic_cell: float = 0.10

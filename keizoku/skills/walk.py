@@ -1,17 +1,35 @@
 """Built-in skills on the controller alone: ``walk`` (to a goal pose), ``stand`` and ``look_at``.
 
-``walk`` is the simple, flat-floor walk of the executive issue: it plans a straight-line footstep
-sequence with ``keizoku.control.footsteps.footsteps_towards`` and sends it to the controller.
-The goal is the pose of the *stance* (the midpoint between the soles and their mean yaw) in the
-map frame. It converts to the controller's gait frame through ``SkillContext.gait_from_map``,
-that is through the controller's ``target_base_pose``: until localization writes a fused ``pose``
-the map frame is the gait frame at start, so this walk is **odometry only** - it succeeds when
-the controller's own planned stance is within tolerance of the goal, whatever the real robot's
-drift against that plan. The heightmap planner, collision checks and online footstep correction
-of issue 7 replace the planning step, not this interface.
+``walk`` plans footsteps to a goal stance on the accumulated map and walks them, correcting the
+remaining landings from the localization error as it goes (thesis §4.6.2, ch. 6 §2):
 
-The goal may be dynamic (a callable, Python trees only): it is re-read every step and the
-remaining footsteps are replaced when it moves (recognise-while-moving's stance goal).
+* **Planning** (``keizoku.skills.footstep_planner``): weighted A* over foot placements on the
+  world ``map``'s heightmap (the *remembered* map, never only the newest scan: a carried box that
+  hides the feet from the laser changes nothing, ch. 6 §2.6), footholds snapped to the detected
+  ``planes`` (ch. 6 §2.2) and refused across edges, a body box checked against the map's
+  python-fcl octree with a 0.2 m foot band so steps are stepped on, not avoided (§4.6.2). The map
+  is in the odometry-origin frame; ``odom_correction`` (map <- odom) and
+  ``SkillContext.gait_from_map`` (gait <- map) take the feet there and the footsteps back.
+* **Unknown terrain policy**: with a map, cells never observed (and beyond the hole filling) are
+  not footholds, except the ground under and between the current soles (the robot stands on it,
+  even when its own body hides it); a goal on unknown terrain fails with that reason. With no map
+  at all (no world ``map``, e.g. the ``flat`` scene without sensors) the floor is taken as flat
+  at the current feet's height and free: the walk is then the odometry-only, obstacle-blind walk
+  of the executive issue, planned by the same search.
+* **Online footstep correction (Eq. 6.1)**: at every landing the transform the plan was made
+  with (gait <- odom, through the fused ``pose``) is compared with the current one; the error
+  (dx, dy, dyaw) between where the plan says the robot is and where localization says it is, less
+  what the landing foot already carries, is spread over the n remaining footsteps, step i getting
+  i/n of it, so the last one gets all of it; a corrected foot that would touch its support foot is
+  moved out along its own lateral axis until it clears (the thesis's lateral repair).
+* **Failure with a reason**: no plan (goal in collision, on an edge, on unknown terrain,
+  unreachable, search budget spent), a fall, a timeout, or no convergence after three plans.
+
+The goal is the pose of the *stance* (the midpoint between the soles and their mean yaw) in the
+map frame. It may be dynamic (a callable, Python trees only): it is re-read every tick and the
+remaining footsteps are re-planned from the foot in flight when it moves (recognise-while-moving's
+stance goal). Success is judged on the controller's planned stance against the goal taken into
+the gait frame with the current localization.
 
 ``stand`` holds the stance for a while (or until halted); ``look_at`` points the head camera at a
 point, claiming only the head, so it can run in a ``Parallel`` beside a walk.
@@ -20,19 +38,24 @@ point, claiming only the head, so it can run in a ``Parallel`` beside a walk.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-from keizoku.control.footsteps import Footstep, footsteps_towards, other
+from keizoku.control.footsteps import Footstep, other, transform_footsteps
 from keizoku.control.gait import GaitParams, beside
 from keizoku.skills.base import (
     Category, Parameter, Phase, Skill, SkillBehaviour, Status, controller_ready, joints_below, planar_matrix,
-    upright, wrap_angle)
+    planar_pose, upright, wrap_angle)
+from keizoku.skills.footstep_planner import (
+    FootstepPlan, PlannerParams, body_box_check, plan_footsteps, soles_overlap)
 
 _GAIT = GaitParams()
 STEP_TIME_S = _GAIT.single_support_duration * (1 + _GAIT.double_support_ratio)  # 0.91 s
 FEET_SPACING = _GAIT.feet_spacing
 LEG_LIMIT_C = 95.0  # refuse to start walking with a leg joint this hot (T_max is 100 C)
+CORRECTION_DEADBAND = (0.005, math.radians(0.3))  # m, rad: smaller errors are left alone
+LATERAL_REPAIR_STEP, LATERAL_REPAIR_MAX = 0.01, 0.10  # m
 
 
 def stance_of(left: Footstep, right: Footstep) -> tuple[float, float, float]:
@@ -46,28 +69,86 @@ def _apply(T: np.ndarray, pose: tuple[float, float, float]) -> tuple[float, floa
     return float(P[0, 3]), float(P[1, 3]), math.atan2(P[1, 0], P[0, 0])
 
 
+def _planar(T: np.ndarray | None) -> np.ndarray:
+    """The planar part (x, y, yaw) of a transform as a 4x4 (identity for None)."""
+    if T is None:
+        return np.eye(4)
+    return planar_matrix(*planar_pose(np.asarray(T, dtype=float)))
+
+
+def correct_footsteps(footsteps: list[Footstep], support: Footstep, applied: np.ndarray, target: np.ndarray,
+                      params: PlannerParams = PlannerParams()) -> tuple[list[Footstep], list[np.ndarray]]:
+    """Eq. 6.1: spread a pose correction over the remaining footsteps, with lateral repair.
+
+    The footsteps are the plan's, uncorrected (gait frame). ``applied`` is the correction (x, y,
+    yaw of a planar transform, gait frame) the support foot (the foot landing now) carries,
+    ``target`` the full correction localization asks for now; with n footsteps, step i gets
+    ``applied + (i / n) (target - applied)``: the last one gets the whole error. A corrected foot
+    that would touch its support foot (the previous corrected one) is moved along its own y axis,
+    away from it, in 1 cm steps up to 10 cm (ch. 6 §2.3's collision repair).
+
+    Returns:
+        (corrected footsteps, the correction each carries).
+    """
+    n = len(footsteps)
+    out: list[Footstep] = []
+    carried: list[np.ndarray] = []
+    prev = support
+    for i, f in enumerate(footsteps, start=1):
+        c = applied + (i / n) * (target - applied)
+        c[2] = applied[2] + (i / n) * wrap_angle(target[2] - applied[2])
+        g = transform_footsteps([f], planar_matrix(*c))[0]
+        if g.side != prev.side:
+            away = 1.0 if g.side == "left" else -1.0  # a left foot moves to its +y, a right one to -y
+            shift = 0.0
+            while shift < LATERAL_REPAIR_MAX - 1e-9 and soles_overlap(
+                    [prev.x, prev.y, prev.yaw], [g.x, g.y, g.yaw], params.foot_length, params.foot_width,
+                    params.foot_gap)[0]:
+                shift += LATERAL_REPAIR_STEP
+                g = g.moved(dx=-math.sin(g.yaw) * away * LATERAL_REPAIR_STEP,
+                            dy=math.cos(g.yaw) * away * LATERAL_REPAIR_STEP)
+        out.append(g)
+        carried.append(c)
+        prev = g
+    return out, carried
+
+
+def _params_of(T: np.ndarray) -> np.ndarray:
+    return np.array(planar_pose(T), dtype=float)
+
+
 class WalkBehaviour(SkillBehaviour):
-    """Plans footsteps to the goal, sends them, follows a moving goal, stops safely when halted."""
+    """Plans footsteps to the goal, sends them, corrects them while walking, stops safely when halted."""
 
     def initialise(self) -> None:
         super().initialise()
         self._goal_gait: tuple[float, float, float] | None = None
+        self._goal_sent: tuple[float, float, float] | None = None  # map frame
         self._sent_at: float | None = None
         self._deadline = math.inf
         self._landed = 0
         self._attempts = 0
         self._replans = 0
+        self.corrections = 0
         self.footsteps: list[Footstep] = []
+        self.last_plan: FootstepPlan | None = None
+        self._planned: list[Footstep] = []  # the plan as sent, uncorrected (gait frame at plan time)
+        self._carried: list[np.ndarray] = []  # correction each planned footstep carries now
+        self._T_plan = np.eye(4)  # gait <- odom when planned
 
-    # --- goal handling ---------------------------------------------------------------------------
+    # --- frames ----------------------------------------------------------------------------------
     def goal_map(self) -> tuple[float, float, float] | None:
         return self.param("goal")
 
-    def _goal_in_gait(self) -> tuple[float, float, float] | None:
+    def _gait_from_odom(self, snap) -> np.ndarray:
+        """gait <- odometry origin (the accumulated map's frame), planar."""
+        return _planar(self.context.gait_from_map(snap)) @ _planar(snap.value("odom_correction"))
+
+    def _goal_in_gait(self, snap=None) -> tuple[float, float, float] | None:
         g = self.goal_map()
         if g is None:
             return None
-        return _apply(self.context.gait_from_map(), tuple(g))
+        return _apply(self.context.gait_from_map(snap), tuple(g))
 
     def _error(self, goal: tuple[float, float, float]) -> tuple[float, float]:
         x, y, yaw = stance_of(*self.controller.standing_feet())
@@ -77,18 +158,66 @@ class WalkBehaviour(SkillBehaviour):
         d, a = self._error(goal)
         return d <= self.params["tolerance_xy"] and a <= self.params["tolerance_yaw"]
 
-    def _plan(self, left: Footstep, right: Footstep, goal: tuple[float, float, float],
-              first: str | None = None) -> list[Footstep]:
+    # --- planning --------------------------------------------------------------------------------
+    def planner_params(self) -> PlannerParams:
         scale = min(1.0, max(0.25, float(self.context.speed_scale)))
-        return footsteps_towards(left, right, goal[0], goal[1], goal[2],
-                                 step_length=self.params["step_length"] * scale, first=first)
+        fwd = min(_GAIT.max_step_forward, self.params["step_length"] * scale)
+        return PlannerParams(max_forward=fwd, spacing=FEET_SPACING, foot_length=_GAIT.foot_length,
+                             foot_width=_GAIT.foot_width,
+                             heuristic_clearance=max(0.1, self.params["body_width"] / 2 - 0.03))
 
-    def _send(self, goal: tuple[float, float, float]) -> None:
+    def _plan(self, left: Footstep, right: Footstep, goal_map: tuple[float, float, float], snap,
+              first: str | None = None) -> FootstepPlan:
+        """Plan in the map's (odometry-origin) frame from gait-frame feet to a map-frame goal."""
+        T_go = self._gait_from_odom(snap)
+        T_og = np.linalg.inv(T_go)
+        T_om = np.linalg.inv(_planar(snap.value("odom_correction")))
+        lo, ro = transform_footsteps([left, right], T_og)
+        goal_o = _apply(T_om, tuple(goal_map))
+        amap: Any = snap.value("map") if self.params["use_map"] else None
+        hm = getattr(amap, "heightmap", None)
+        height = origin = None
+        res = 0.02
+        planes: tuple = ()
+        collides = None
+        if hm is not None:
+            height, origin, res = hm.height, hm.origin, hm.resolution
+            planes = snap.value("planes") or getattr(amap, "planes", ())
+            pad = 2.0
+            lo_xy = np.minimum([lo.x, lo.y], goal_o[:2]) - pad
+            hi_xy = np.maximum([lo.x, lo.y], goal_o[:2]) + pad
+            z0 = min(left.z, right.z)
+            cmap = amap.collision_map(resolution=0.05, bounds=((lo_xy[0], lo_xy[1], z0 - 1.0),
+                                                               (hi_xy[0], hi_xy[1], z0 + 3.0)))
+            size = (self.params["body_depth"], self.params["body_width"], self.params["body_height"])
+            collides = body_box_check(cmap, size, self.params["body_forward"], self.params["foot_band"])
+        plan = plan_footsteps(lo, ro, goal_o, height, origin, res, planes, collides, self.planner_params(),
+                              first=first)
+        plan.footsteps = transform_footsteps(plan.footsteps, T_go)
+        self.last_plan = plan
+        self._T_plan = T_go
+        self.log.debug("%s: plan %s in %.3f s (%d expansions, %s)", self.name, "ok" if plan.ok else "failed",
+                       plan.seconds, plan.expanded, "map" if hm is not None else "no map")
+        return plan
+
+    def _adopt(self, steps: list[Footstep], goal_map, goal_gait) -> None:
+        self._planned = list(steps)
+        self._carried = [np.zeros(3) for _ in steps]
+        self._goal_sent = tuple(goal_map)
+        self._goal_gait = goal_gait
+
+    def _send(self, goal_gait: tuple[float, float, float], snap) -> Status:
         left, right = self.controller.standing_feet()
-        steps = self._plan(left, right, goal)
+        plan = self._plan(left, right, self.goal_map(), snap)
+        if not plan.ok:
+            return self.fail(plan.reason)
+        if not plan.footsteps:
+            self.feedback_message = "already at the goal"
+            return Status.SUCCESS
+        steps = plan.footsteps
         self.controller.walk(steps)
         self.footsteps = steps
-        self._goal_gait = goal
+        self._adopt(steps, self.goal_map(), goal_gait)
         self._attempts += 1
         self._sent_at = self.now
         self._landed = -1
@@ -96,39 +225,69 @@ class WalkBehaviour(SkillBehaviour):
         if timeout <= 0:
             timeout = 5.0 + 1.5 * STEP_TIME_S * (len(steps) + 2)
         self._deadline = self.now + timeout
-        self.feedback_message = f"walking {len(steps)} footsteps to ({goal[0]:.2f}, {goal[1]:.2f}, {goal[2]:.2f})"
+        self.feedback_message = (f"walking {len(steps)} footsteps to ({goal_gait[0]:.2f}, {goal_gait[1]:.2f}, "
+                                 f"{goal_gait[2]:.2f}) (planned in {plan.seconds:.2f} s)")
         self.log.debug("%s: %s", self.name, self.feedback_message)
+        return Status.RUNNING
 
-    def _replan_in_flight(self, goal: tuple[float, float, float]) -> None:
+    def _replan_in_flight(self, goal_gait: tuple[float, float, float], snap) -> Status:
         """Replace the footsteps after the one in flight with a plan to the new goal."""
         remaining = self.controller.remaining_footsteps()
-        if not remaining or self.controller.support == "both":
-            return  # wait for a single support: the foot in flight is known then
+        if not remaining:
+            return Status.RUNNING
         landing = remaining[0]
         # Plan from the landing foot and a virtual partner beside it: the stance foot's next step
-        # then goes a full step past the landing foot, not half a step (as planning from the
-        # midpoint of the stance foot, a step behind, would).
+        # then goes a full step past the landing foot, not half a step.
         partner = beside(landing, FEET_SPACING)
         feet = {landing.side: landing, partner.side: partner}
-        steps = self._plan(feet["left"], feet["right"], goal, first=other(landing.side))
+        plan = self._plan(feet["left"], feet["right"], self.goal_map(), snap, first=other(landing.side))
+        if not plan.ok:
+            self.controller.stop()
+            return self.fail(f"goal moved: {plan.reason}")
+        steps = plan.footsteps or [beside(landing, FEET_SPACING)]
         applied = self.controller.replace_footsteps(steps)  # False: applied at the next single support
         self.footsteps = [landing] + steps
-        self._goal_gait = goal
+        self._adopt([landing] + steps, self.goal_map(), goal_gait)
         self._replans += 1
         self._deadline = max(self._deadline, self.now + 5.0 + 1.5 * STEP_TIME_S * (len(steps) + 2))
         self.feedback_message = f"goal moved: replanned {len(steps)} footsteps{'' if applied else ' (pending)'}"
+        return Status.RUNNING
+
+    def _correct(self, snap) -> None:
+        """Eq. 6.1 at a landing: spread the localization error over the remaining footsteps."""
+        remaining = self.controller.remaining_footsteps()
+        k = len(self._planned) - len(remaining)  # index of the foot in flight in the plan
+        if len(remaining) < 2 or k < 0 or k >= len(self._planned):
+            return
+        # Full correction: the plan's footsteps taken with today's gait <- odom instead of the
+        # one they were planned with (localization moved the map under the gait frame).
+        D = _params_of(self._gait_from_odom(snap) @ np.linalg.inv(self._T_plan))
+        applied = self._carried[k]
+        err = D - applied
+        err[2] = wrap_angle(err[2])
+        if math.hypot(err[0], err[1]) < CORRECTION_DEADBAND[0] and abs(err[2]) < CORRECTION_DEADBAND[1]:
+            return
+        corrected, carried = correct_footsteps(self._planned[k + 1:], remaining[0], applied.copy(), D,
+                                               self.planner_params())
+        self.controller.replace_footsteps(corrected)
+        self._carried[k + 1:] = carried
+        self.footsteps = [remaining[0]] + corrected
+        self.corrections += 1
+        self.feedback_message = (f"corrected {len(corrected)} footsteps by up to ({D[0]:+.3f}, {D[1]:+.3f} m, "
+                                 f"{math.degrees(D[2]):+.1f} deg) (Eq. 6.1)")
+        self.log.debug("%s: %s", self.name, self.feedback_message)
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> Status | None:
-        goal = self._goal_in_gait()
+        snap = self.context.snapshot()
+        goal = self._goal_in_gait(snap)
         if goal is None:
             self.feedback_message = "waiting for a goal"
             return Status.RUNNING
         if self._within(goal):
             self.feedback_message = "already at the goal"
             return Status.SUCCESS
-        self._send(goal)
-        return Status.RUNNING
+        return self._send(goal, snap)
 
     def step(self) -> Status:
         c = self.controller
@@ -137,23 +296,28 @@ class WalkBehaviour(SkillBehaviour):
         if self.now > self._deadline:
             return self.fail(f"timed out after {self.now - self._sent_at:.1f} s with "
                              f"{len(c.remaining_footsteps())} footsteps left")
-        goal = self._goal_in_gait()
+        snap = self.context.snapshot()
+        goal = self._goal_in_gait(snap)
         if goal is None:
             self.feedback_message = "waiting for a goal"
             return Status.RUNNING
         if self._goal_gait is None:
             if self._within(goal):
                 return Status.SUCCESS
-            self._send(goal)
-            return Status.RUNNING
-        moved = (math.hypot(goal[0] - self._goal_gait[0], goal[1] - self._goal_gait[1]) > 0.02
-                 or abs(wrap_angle(goal[2] - self._goal_gait[2])) > math.radians(2.0))
+            return self._send(goal, snap)
+        gm, sent = self.goal_map(), self._goal_sent
+        moved = (math.hypot(gm[0] - sent[0], gm[1] - sent[1]) > 0.02
+                 or abs(wrap_angle(gm[2] - sent[2])) > math.radians(2.0))
         if c.walking:
-            # The goal is re-read every tick and acted on once per step, in single support (the
-            # foot in flight is known then; the gait applies a late replacement at the next one).
-            if moved and c.support != "both" and c.landed_count != self._landed:
-                self._replan_in_flight(goal)
+            # Acted on once per step, in single support (the foot in flight is known then; the
+            # gait applies a late replacement at the next one): a moved goal is re-planned, the
+            # localization error is spread over the remaining footsteps (Eq. 6.1).
+            if c.support != "both" and c.landed_count != self._landed:
                 self._landed = c.landed_count
+                if moved:
+                    return self._replan_in_flight(goal, snap)
+                if self.params["correct"]:
+                    self._correct(snap)
             return Status.RUNNING
         if c.state != "standing":
             return Status.RUNNING
@@ -165,8 +329,7 @@ class WalkBehaviour(SkillBehaviour):
             d, a = self._error(goal)
             return self.fail(f"stopped {d:.2f} m and {math.degrees(a):.1f} deg from the goal after "
                              f"{self._attempts} plans")
-        self._send(goal)
-        return Status.RUNNING
+        return self._send(goal, snap)
 
     def halt(self) -> None:
         if self.controller.walking:
@@ -180,20 +343,30 @@ class WalkBehaviour(SkillBehaviour):
 
 
 class WalkSkill(Skill):
-    """Walk to a goal pose (flat floor, straight-line footsteps, odometry-only goal frame)."""
+    """Walk to a goal pose: footsteps planned on the accumulated map, corrected from localization."""
 
     name = "walk"
-    description = "walk to a stance pose in the map frame (flat floor; odometry only until localization exists)"
+    description = ("walk to a stance pose in the map frame: footsteps planned on the accumulated map "
+                   "(flat floor when there is none), corrected online from localization (Eq. 6.1)")
     category = Category.LOCOMOTION
     resources = frozenset({"legs", "base"})
-    reads = ("control", "pose", "joint_temperature")
+    reads = ("control", "pose", "joint_temperature", "map", "planes", "odom_correction")
     velocity_model = "walk"
     parameters = (
         Parameter("goal", "pose2d", doc="stance goal [x, y, yaw] in the map frame", dynamic=True),
         Parameter("tolerance_xy", "float", 0.05, "success radius of the stance [m]"),
         Parameter("tolerance_yaw", "float", 0.05, "success yaw error [rad]"),
-        Parameter("step_length", "float", 0.2, "forward step length [m]"),
+        Parameter("step_length", "float", 0.2, "forward step length [m] (at most the gait's 0.25 m)"),
         Parameter("timeout", "float", 0.0, "fail after this many seconds (0: from the footstep count)"),
+        Parameter("use_map", "bool", True, "plan on the accumulated map when there is one"),
+        Parameter("correct", "bool", True, "correct the remaining footsteps from localization (Eq. 6.1)"),
+        Parameter("body_depth", "float", 0.40, "body box depth for the collision check [m]"),
+        Parameter("body_width", "float", 0.62, "body box width [m]"),
+        Parameter("body_height", "float", 1.75, "body box height above the soles [m]"),
+        Parameter("body_forward", "float", 0.0, "body box centre ahead of the stance midpoint [m] "
+                  "(more when carrying)"),
+        Parameter("foot_band", "float", 0.20, "band above the soles left out of the collision check [m] "
+                  "(steps are stepped on, §4.6.2)"),
     )
     preconditions = (controller_ready, joints_below(LEG_LIMIT_C, ("hip", "knee", "ankle")))
     hold_conditions = (upright,)
