@@ -36,7 +36,7 @@ from keizoku.world_model.store import WorldModel
 from keizoku.world_model.types import PoseEstimate, matrix_to_pose6, pose6_to_matrix
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
-LEVER_FROM_MIDPLANE = 0.02 + 0.05  # parts.add_door_wall: DOOR_THICKNESS / 2 + HANDLE_STANDOFF
+DOOR_HALF_THICKNESS = 0.02  # parts.add_door_wall: the lever body sits on the door's mid-plane
 
 
 def _planar(yaw: float, p: np.ndarray) -> np.ndarray:
@@ -69,7 +69,7 @@ def true_targets(sim, T_mw: np.ndarray) -> dict[str, np.ndarray]:
         p_lever, R_lever = bodies[obj["door_lever"]]
         p_door, R_door = bodies[obj["door"]]
         push = R_door[:, 0]  # the door frame's x: from its near face to its far face
-        root = p_lever - LEVER_FROM_MIDPLANE * R_lever[:, 0]
+        root = p_lever - DOOR_HALF_THICKNESS * R_door[:, 0]  # the lever axis on the near face
         out["door"] = frame(push, root)
         out["door_hinge"] = frame(push, np.array([p_door[0], p_door[1], p_lever[2]]))
     if "valve_body" in obj and obj["valve_body"] in bodies:

@@ -17,9 +17,10 @@ parameters. Steps:
    handle must be a door's width (``width_range``); the hinge is at its far end from the handle
    (the lever's free end points at it, and the handle sits ``HANDLE_FROM_EDGE`` from the latch edge).
 6. **Lever axis**: the lever bar's extent along the door, less half the lever's length (model),
-   gives the spindle; its height is the bar's median height. The target origin is on the spindle
-   ``HANDLE_STANDOFF`` in front of the door face; the hinge target is ``HANDLE_TO_HINGE`` along the
-   door (model) on the door's far face.
+   gives the spindle; its height is the bar's median height. The target origin is where the
+   spindle meets the door's near face (the lever is ``HANDLE_STANDOFF`` in front of it, toward
+   the robot); the hinge target is ``HANDLE_TO_HINGE`` along the door (model) on the door's far
+   face.
 
 A coplanar door (no step between door and wall) fails step 5 (its run is the whole wall): it is
 not recognised; the lever alone does not say which side the hinge is.
@@ -214,16 +215,17 @@ def _door_from_lever(pts: np.ndarray, vp: np.ndarray, plane: VerticalPlane, u: n
     if not (params.edge_min <= min(e1 - mid, mid - e0) <= params.edge_max):
         return None
     # A lever stands alone off the door: nothing else at its standoff just above or below it
-    # (a strip of a wall or frame in the band has neighbours there).
+    # (a strip of a wall or frame in the band has neighbours there; the opening's reveal lies
+    # beside the lever, ~0.1 m beyond its axis, outside this window).
     standoff = (dl > params.handle_band[0]) & (dl < params.handle_band[1])
-    box = standoff & (ul >= a - 0.1) & (ul <= b + 0.1) & (np.abs(z - zm) <= 0.25) & (np.abs(z - zm) > 0.05)
+    box = standoff & (ul >= a - 0.03) & (ul <= b + 0.03) & (np.abs(z - zm) <= 0.25) & (np.abs(z - zm) > 0.05)
     if np.count_nonzero(box) > params.max_neighbours * len(bar):
         return None
     # Lever axis: the bar spans the lever's length from the spindle towards the hinge.
     u_axis = mid - side * M.HANDLE_LEVER_LENGTH / 2
     z_axis = float(np.median(z[bar]))
     push = -local.normal
-    origin = local.point(u_axis, z_axis) + local.normal * M.HANDLE_STANDOFF
+    origin = local.point(u_axis, z_axis)  # on the door's near face (the lever stands off it)
     T_door = M.frame_from_x(push, origin)
     hinge = local.point(u_axis + side * M.HANDLE_TO_HINGE, z_axis) - local.normal * M.DOOR_THICKNESS
     T_hinge = M.frame_from_x(push, hinge)

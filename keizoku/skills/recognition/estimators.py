@@ -20,6 +20,11 @@ world's ``targets`` mapping (read, replace its own ids, write back; the package'
 lock so two recognisers in worker threads do not lose each other's update). Cloud recognisers are
 ``worker = True``: the runner runs them in its worker thread in real-time mode. Nothing here reads
 the simulator.
+
+A recogniser whose object is being moved by a skill (the door while ``open_door`` swings it; the
+map keeps the closed door's voxels beside the opening one's) can be paused with ``enabled =
+False``; the fused target then stays as it was. A few outlying detections are held back by the
+track's gate; ``reset_after`` (3) consistent ones replace it.
 """
 
 from __future__ import annotations
@@ -94,6 +99,7 @@ class _CloudRecogniser(Estimator):
     def __init__(self, period: float | None = None):
         if period is not None:
             self.period = float(period)
+        self.enabled = True  # a skill that moves the object (open_door) may switch it off
         self._map_stamp = -math.inf
         self.tracks: dict[str, TargetTrack] = {}
         self.timing = _Timing()
@@ -105,6 +111,8 @@ class _CloudRecogniser(Estimator):
         raise NotImplementedError
 
     def update(self, frame: SensorFrame, control: ControlInput | None, world: WorldModel) -> None:
+        if not self.enabled:
+            return
         m = world.value("map")
         if m is None or not m.stamp > self._map_stamp:
             return
@@ -198,6 +206,7 @@ class BoxRecogniser(Estimator):
     def __init__(self, params: BoxParams | None = None, rate_hz: float = 3.0, search_hz: float = 1.0,
                  track_s: float = 5.0):
         self.params = params or BoxParams()
+        self.enabled = True
         self.interval = 1.0 / float(rate_hz)
         self.search_interval = 1.0 / float(search_hz)
         self.track_s = float(track_s)
@@ -219,7 +228,7 @@ class BoxRecogniser(Estimator):
         return self._kin.transforms(frame.q)[CAMERA_FRAME]
 
     def update(self, frame: SensorFrame, control: ControlInput | None, world: WorldModel) -> None:
-        if not frame.camera:
+        if not frame.camera or not self.enabled:
             return
         image = frame.camera[-1]
         if image.stamp + 1e-9 < self._next:

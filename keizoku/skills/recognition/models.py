@@ -6,9 +6,11 @@ not imported. Only shapes and sizes live here: every *pose* comes from the senso
 
 Target frames written to the world model (map frame, REP-103, ``Target.pose`` = x y z roll pitch yaw):
 
-* ``door``: origin on the lever's rotation axis (the spindle) where it meets the near lever, i.e.
-  ``HANDLE_STANDOFF`` in front of the door's near face, at the lever's height; x = the door
-  normal pointing away from the robot's side (the push direction), z up.
+* ``door``: origin on the lever's rotation axis (the spindle) where it meets the door's near face
+  (the lever itself is ``HANDLE_STANDOFF`` in front of it, toward the robot), at the lever's
+  height; x = the door normal pointing away from the robot's side (the push direction), z up.
+  This is the convention ``keizoku.skills.open_door`` reads (and the mission brief's "lever axis
+  on the door face").
 * ``door_hinge``: origin on the hinge axis (the door's far face at its hinge edge) at handle
   height, same orientation as ``door``.
 * ``valve``: origin at the wheel centre (the rim's centre line), x = the wheel axis pointing into
