@@ -98,9 +98,9 @@ class GroundTruthDoorRecogniser(Estimator):
         self.writes += 1
 
 
-def run_open_door(seed: int, offset=(0.0, 0.0, 0.0), max_seconds: float = 120.0, **params):
-    """The skill on the door scene, lidar and cameras off; returns (runner, behaviour, figures)."""
-    sim = SimBackend("door", seed, lidar=False, camera=False)
+def run_open_door(seed: int, offset=(0.0, 0.0, 0.0), max_seconds: float = 120.0, scene: str = "door", **params):
+    """The skill on a door scene, lidar and cameras off; returns (runner, behaviour, figures)."""
+    sim = SimBackend(scene, seed, lidar=False, camera=False)
     nodes = {}
 
     def build_tree(context):
@@ -108,7 +108,7 @@ def run_open_door(seed: int, offset=(0.0, 0.0, 0.0), max_seconds: float = 120.0,
         nodes["open_door"] = node
         return FallGuard(name="guard", child=node, context=context.skill_context)
 
-    mission = Mission.from_function(build_tree, name="open_door_test", scene="door", max_seconds=max_seconds)
+    mission = Mission.from_function(build_tree, name="open_door_test", scene=scene, max_seconds=max_seconds)
     t0 = time.process_time()
     runner = Runner(mission, backend=sim)
     recogniser = GroundTruthDoorRecogniser(sim, runner.controller, seed, offset=offset)
