@@ -18,10 +18,19 @@ import cv2
 import numpy as np
 import pytest
 
-from keizoku.benchmarks.recognition import run_recognition, walking_minus_standing
+from keizoku.benchmarks.recognition import run_recognition
 from keizoku.skills.recognition import (
-    BoxRecogniser, DoorRecogniser, TargetMap, TargetTrack, ValveRecogniser, detect_box, detect_door, detect_valve,
-    recognition_estimators, target_radius)
+    BoxRecogniser,
+    DoorRecogniser,
+    TargetMap,
+    TargetTrack,
+    ValveRecogniser,
+    detect_box,
+    detect_door,
+    detect_valve,
+    recognition_estimators,
+    target_radius,
+)
 from keizoku.skills.recognition import models as M
 from keizoku.world_model.store import WorldModel
 from keizoku.world_model.types import Target

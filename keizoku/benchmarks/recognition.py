@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -66,7 +67,7 @@ def true_targets(sim, T_mw: np.ndarray) -> dict[str, np.ndarray]:
         return T_mw @ frame_from_x(x_axis, origin)
 
     if "door_lever" in obj and obj["door_lever"] in bodies:
-        p_lever, R_lever = bodies[obj["door_lever"]]
+        p_lever, _ = bodies[obj["door_lever"]]
         p_door, R_door = bodies[obj["door"]]
         push = R_door[:, 0]  # the door frame's x: from its near face to its far face
         root = p_lever - DOOR_HALF_THICKNESS * R_door[:, 0]  # the lever axis on the near face

@@ -23,7 +23,12 @@ from collections.abc import Iterable, Mapping
 
 from keizoku.skills.recognition.box import BoxDetection, BoxParams, detect_box
 from keizoku.skills.recognition.door import DoorDetection, DoorParams, detect_door
-from keizoku.skills.recognition.estimators import BoxRecogniser, DoorRecogniser, ValveRecogniser, write_targets
+from keizoku.skills.recognition.estimators import (
+    BoxRecogniser,
+    DoorRecogniser,
+    ValveRecogniser,
+    write_targets,
+)
 from keizoku.skills.recognition.fusion import TargetMap, TargetTrack
 from keizoku.skills.recognition.models import target_radius
 from keizoku.skills.recognition.valve import ValveDetection, ValveParams, detect_valve
@@ -54,7 +59,22 @@ def recognition_estimators(scene_objects: Iterable[str] | Mapping[str, object] |
 
 
 __all__ = [
-    "BoxDetection", "BoxParams", "BoxRecogniser", "DoorDetection", "DoorParams", "DoorRecogniser", "KINDS",
-    "TargetMap", "TargetTrack", "ValveDetection", "ValveParams", "ValveRecogniser", "detect_box", "detect_door",
-    "detect_valve", "recognition_estimators", "target_radius", "write_targets",
+    "KINDS",
+    "BoxDetection",
+    "BoxParams",
+    "BoxRecogniser",
+    "DoorDetection",
+    "DoorParams",
+    "DoorRecogniser",
+    "TargetMap",
+    "TargetTrack",
+    "ValveDetection",
+    "ValveParams",
+    "ValveRecogniser",
+    "detect_box",
+    "detect_door",
+    "detect_valve",
+    "recognition_estimators",
+    "target_radius",
+    "write_targets",
 ]

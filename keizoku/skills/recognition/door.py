@@ -34,7 +34,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from keizoku.skills.recognition import models as M
-from keizoku.skills.recognition.geometry import VerticalPlane, label_clusters, refit_vertical, vertical_planes
+from keizoku.skills.recognition.geometry import (
+    VerticalPlane,
+    label_clusters,
+    refit_vertical,
+    vertical_planes,
+)
 
 
 @dataclass(frozen=True)
@@ -241,6 +246,6 @@ def _door_from_lever(pts: np.ndarray, vp: np.ndarray, plane: VerticalPlane, u: n
     cov[:3, :3] = R @ cov_local @ R.T
     cov[3, 3] = cov[4, 4] = 0.01 ** 2
     cov[5, 5] = s_yaw ** 2
-    return DoorDetection(T_door=T_door, T_hinge=T_hinge, cov=cov, width=float(width), lever_points=int(len(bar)),
+    return DoorDetection(T_door=T_door, T_hinge=T_hinge, cov=cov, width=float(width), lever_points=len(bar),
                          surface_points=n_surf, hinge_side=side,
                          info={"plane_rms": rms, "lever_u": (a, b), "slab": (e0, e1), "zm": zm})

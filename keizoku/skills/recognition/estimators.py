@@ -33,7 +33,8 @@ import logging
 import math
 import threading
 import time
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -220,7 +221,10 @@ class BoxRecogniser(Estimator):
         self.last_error: str | None = None
 
     def _camera_in_base(self, frame: SensorFrame) -> np.ndarray:
-        from keizoku.world_model.localization.visual_odometry import CAMERA_FRAME, HeadKinematics
+        from keizoku.world_model.localization.visual_odometry import (
+            CAMERA_FRAME,
+            HeadKinematics,
+        )
 
         if self._kin is None or self._kin_key != frame.joint_names:
             self._kin = HeadKinematics(tuple(frame.joint_names), frames=(CAMERA_FRAME,))

@@ -163,7 +163,7 @@ class TargetMap(Mapping):
     def __repr__(self) -> str:
         return f"TargetMap({', '.join(self._items)})"
 
-    def replace(self, **targets: Target) -> "TargetMap":
+    def replace(self, **targets: Target) -> TargetMap:
         """A new map with ``targets`` added or replaced."""
         d = dict(self._items)
         d.update(targets)

@@ -26,7 +26,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from keizoku.skills.recognition import models as M
-from keizoku.skills.recognition.geometry import label_clusters, ransac_circle, refine_circle, vertical_planes
+from keizoku.skills.recognition.geometry import (
+    label_clusters,
+    ransac_circle,
+    refine_circle,
+    vertical_planes,
+)
 
 
 @dataclass(frozen=True)
