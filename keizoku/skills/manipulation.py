@@ -92,7 +92,7 @@ def arc_path(T_start: np.ndarray, centre: Sequence[float], axis: Sequence[float]
     The controller interpolates each segment linearly (position) and geodesically (rotation);
     10 deg steps on a 0.2 m radius keep the chord within 1 mm of the arc.
     """
-    n = max(1, int(math.ceil(abs(angle) / max_step)))
+    n = max(1, math.ceil(abs(angle) / max_step))
     return [rotate_about_axis(T_start, centre, axis, angle * k / n) for k in range(1, n + 1)]
 
 
@@ -324,9 +324,8 @@ class ReachGrasp:
                 if not (held and self.outcome.tug_force >= p.min_tug_force):
                     return self._finish(False, now)
                 self._enter("reseat", now)
-        elif self.phase == "reseat":
-            if c.hand_done(side):
-                return self._finish(c.hand_state(side) == "holding", now)
+        elif self.phase == "reseat" and c.hand_done(side):
+            return self._finish(c.hand_state(side) == "holding", now)
         return Status.RUNNING if self.phase not in ("done", "failed") else (
             Status.SUCCESS if self.phase == "done" else Status.FAILURE)
 

@@ -406,7 +406,8 @@ class TurnValveBehaviour(SkillBehaviour):
         if refined is not None:
             achieved = refined
         resist = float(np.median(self._moments)) if self._moments else 0.0
-        carried = resist >= MIN_RESIST_MOMENT and not self._slipped
+        # What the rim turned while the hand held it counts, even if it slipped off later.
+        carried = resist >= MIN_RESIST_MOMENT
         counted = self.sign * achieved if carried else 0.0
         self.strokes.append({"commanded_deg": math.degrees(self._stroke_cmd), "achieved_deg": math.degrees(achieved),
                              "resist_nm": resist, "held": not self._slipped, "counted_deg": math.degrees(counted)})
@@ -416,12 +417,13 @@ class TurnValveBehaviour(SkillBehaviour):
         if carried:
             self.turned += counted
             self.wheel_angle += achieved
-            self._lag = max(0.0, abs(self._stroke_cmd) - abs(achieved))
+            if not self._slipped:
+                self._lag = max(0.0, abs(self._stroke_cmd) - abs(achieved))
         c.release(self.side)
         self._enter("release")
         if self._slipped:
             return self._abandon_or_retry("the hand lost the rim during a stroke")
-        if carried and abs(achieved) < MIN_FOLLOW * abs(self._stroke_cmd):
+        if abs(achieved) < MIN_FOLLOW * abs(self._stroke_cmd):
             return self._abandon(f"the wheel did not follow the hand: it turned {math.degrees(abs(achieved)):.0f} "
                                  f"of {math.degrees(abs(self._stroke_cmd)):.0f} deg (stuck?)")
         if not carried:
