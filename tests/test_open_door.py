@@ -212,3 +212,24 @@ def test_missed_grasp_is_detected_and_reported():
     assert "missed grasp" in f["reason"] and "closed on nothing" in f["reason"]
     assert node.attempts == 2
     assert f["door_deg"] < 1.0 and not f["fell"]
+
+
+@pytest.mark.parametrize("params, expected", [
+    ({}, "no 'door' target in the world model"),
+    ({"turn_deg": 80.0}, "turn_deg must be past the latch"),
+    ({"min_open_deg": 95.0}, "min_open_deg <= open_deg"),
+])
+def test_refuses_without_a_door_or_with_bad_parameters(params, expected):
+    """One-line reasons, nothing moved (flat floor, no recogniser: no targets)."""
+    sim = SimBackend("flat", 0, lidar=False, camera=False)
+    nodes = {}
+
+    def build_tree(context):
+        nodes["n"] = context.skill("open_door", name="open_door", **params)
+        return nodes["n"]
+
+    runner = Runner(Mission.from_function(build_tree, name="refuse", scene="flat", max_seconds=5.0), backend=sim)
+    summary = runner.run()
+    assert not summary.success
+    assert expected in nodes["n"].reason and "\n" not in nodes["n"].reason
+    assert sim.time < 3.0

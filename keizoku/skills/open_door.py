@@ -293,6 +293,15 @@ class OpenDoorBehaviour(SkillBehaviour):
 
     # --- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Status | None:
+        m, p = DoorModel(), self.params
+        if not math.degrees(m.latch_max) < p["turn_deg"] < math.degrees(m.handle_max):
+            return self.fail(f"turn_deg must be past the latch ({math.degrees(m.latch_max):.0f} deg) and short of "
+                             f"the lever's stop ({math.degrees(m.handle_max):.0f} deg), got {p['turn_deg']:g}")
+        if not 2.5 < p["unlatch_deg"] <= 20.0:
+            return self.fail(f"unlatch_deg must be in (2.5, 20] deg, got {p['unlatch_deg']:g}")
+        if not 0.0 < p["min_open_deg"] <= p["open_deg"] <= math.degrees(m.max_open) - 5.0:
+            return self.fail(f"need 0 < min_open_deg <= open_deg <= {math.degrees(m.max_open) - 5.0:.0f} deg, got "
+                             f"{p['min_open_deg']:g} and {p['open_deg']:g}")
         why = self._read_door()
         if why:
             return self.fail(why)
