@@ -239,7 +239,10 @@ def _door_from_lever(pts: np.ndarray, vp: np.ndarray, plane: VerticalPlane, u: n
     n_surf = int(np.count_nonzero(around))
     spread = float(np.std(ul[around])) + 1e-3
     s_yaw = math.hypot(rms / (spread * math.sqrt(n_surf)), 0.003)
-    s_u = 0.015 + 0.03 / math.sqrt(len(bar))
+    # Along the door the spindle lies anywhere the bar's known span allows around the points seen:
+    # uniform over the slack between the bar's length (with its end caps) and the extent seen.
+    slack = max(M.HANDLE_LEVER_LENGTH + 2 * M.HANDLE_LEVER_RADIUS - (b - a), 0.0)
+    s_u = slack / 2 / math.sqrt(3) + 0.006
     cov_local = np.diag([0.01 ** 2, s_u ** 2, 0.008 ** 2])
     R = T_door[:3, :3]
     cov = np.zeros((6, 6))

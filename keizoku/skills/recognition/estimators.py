@@ -96,6 +96,9 @@ class _CloudRecogniser(Estimator):
     period = 1.0
     worker = True
     ids: tuple[str, ...] = ()
+    #: Detections fused: few, because each runs on the whole accumulated map, so the newest has
+    #: seen the most (the early, sparse maps' detections should not hold the estimate back).
+    window = 5
 
     def __init__(self, period: float | None = None):
         if period is not None:
@@ -140,7 +143,7 @@ class _CloudRecogniser(Estimator):
         out = {}
         for tid, (T, cov, typ) in found.items():
             Tm = T_mo @ T
-            track = self.tracks.setdefault(tid, TargetTrack(tid, typ))
+            track = self.tracks.setdefault(tid, TargetTrack(tid, typ, window=self.window))
             track.type = typ
             track.add(m.stamp, matrix_to_pose6(Tm), _rotate_cov(T_mo[:3, :3], cov))
             tgt = track.target()
@@ -155,7 +158,7 @@ class _CloudRecogniser(Estimator):
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.tracks = {}
         for k, s in (state.get("tracks") or {}).items():
-            t = TargetTrack(k, s.get("type", k))
+            t = TargetTrack(k, s.get("type", k), window=self.window)
             t.load_state_dict(s)
             self.tracks[k] = t
         self._map_stamp = -math.inf
