@@ -18,8 +18,9 @@ heuristic: distance to the goal stance times (1 + step_cost / max advance) plus 
 times the yaw still to turn (the "distance + turn" heuristic), inflated by ``weight``.
 
 Unknown cells (NaN in the heightmap: never observed and beyond the hole filling's reach) are not
-footholds, with two exceptions: the cells under and between the current soles (the robot stands
-there: that ground is known to hold it even when its own body hides it from the laser), and the
+footholds, with two exceptions: the cells under, between and up to ``standing_margin`` around the
+current soles and any remembered stance (the robot stands or stood there: that ground held it,
+though its own body hides about 0.3 m of floor round its feet from its head laser), and the
 case with no heightmap at all (``height=None``: no map exists, e.g. the ``flat`` scene without
 sensors), where every foothold is flat floor at the current feet's height and only the
 collision callable, if any, can refuse a step. Everything here is in one planar frame (the
@@ -74,8 +75,9 @@ class PlannerParams:
             [m/rad], heuristic inflation (weighted A*).
         goal_xy, goal_yaw: a stance this close to the goal needs no step [m, rad].
         max_expansions, time_limit: search budget (fail with a reason beyond it).
-        standing_margin: the unknown cells around the current soles taken as the ground they stand
-            on extend this far beyond the soles [m].
+        standing_margin: the unknown cells around the current (and remembered) soles taken as
+            the ground they stand on extend this far beyond the soles [m]: the robot's own body
+            hides about 0.3 m of floor around its feet from its head laser.
         lattice_xy, lattice_yaw: state de-duplication resolution [m, rad].
         heuristic_cell, heuristic_clearance: the coarse grid of the heuristic's walking distance
             (Dijkstra around what the heightmap shows as impassable, grown by the clearance: a
@@ -90,7 +92,7 @@ class PlannerParams:
     max_backward: float = 0.15
     max_side: float = 0.10
     max_turn: float = 0.30
-    max_turn_inward: float = 0.15
+    max_turn_inward: float = 0.25
     max_step_height: float = 0.16
     climb_forward: float = 0.45
     climb_height: float = 0.04
@@ -268,6 +270,19 @@ def plane_labels(height: np.ndarray, origin: Sequence[float], resolution: float,
     return labels, used
 
 
+def _despeckle(height: np.ndarray) -> np.ndarray:
+    """3 x 3 median of the heightmap where all nine cells are known (a new array).
+
+    The accumulated heightmap's cells hold a few laser returns each (2-3 on a floor seen from
+    metres away), with outliers of several cm; a median removes them and keeps straight edges
+    (a step's) where they are; features narrower than two cells (4 cm) go with the noise.
+    """
+    known = np.isfinite(height)
+    med = cv2.medianBlur(np.where(known, height, 0.0).astype(np.float32), 3)
+    full = cv2.erode(known.astype(np.uint8), np.ones((3, 3), np.uint8), borderValue=0) > 0
+    return np.where(full, med, height).astype(np.float32)
+
+
 class _Terrain:
     """The heightmap with plane labels, evaluated for many sole poses at once."""
 
@@ -283,7 +298,7 @@ class _Terrain:
         if height is None:
             self.height = None
             return
-        self.height = np.array(height, dtype=np.float32)
+        self.height = _despeckle(np.asarray(height, dtype=np.float32))
         self.origin = np.asarray(origin, float)
         self.res = float(resolution)
         self.labels, self.planes = plane_labels(self.height, self.origin, self.res, planes, p.plane_tolerance)
@@ -305,24 +320,28 @@ class _Terrain:
         lmax = cv2.dilate(lab, k, borderValue=-1.0)
         self.label3 = np.where(lmin == lmax, lmin, -1).astype(np.int32)
 
-    def assume_ground(self, feet: Sequence[Footstep], z: float) -> None:
-        """Take the unknown cells under and between the current soles as ground at height z."""
-        if self.height is None:
+    def assume_ground(self, stances: Sequence[tuple[Footstep, Footstep, float]]) -> None:
+        """Take the unknown cells under and between each stance's soles (grown by
+        ``standing_margin``) as ground at that stance's height (third element)."""
+        if self.height is None or not stances:
             return
         m = self.p.standing_margin
-        pts = []
-        for f in feet:
-            c, s = math.cos(f.yaw), math.sin(f.yaw)
-            for u in (-self.p.foot_length / 2 - m, self.p.foot_length / 2 + m):
-                for v in (-self.p.foot_width / 2 - m, self.p.foot_width / 2 + m):
-                    pts.append((f.x + c * u - s * v, f.y + s * u + c * v))
-        px = (np.array(pts) - self.origin) / self.res
-        hull = cv2.convexHull(np.round(px * 16).astype(np.int32))
         mask = np.zeros(self.height.shape, np.uint8)
-        cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+        zimg = np.zeros(self.height.shape, np.float32)
+        for a, b, z in stances:
+            pts = []
+            for f in (a, b):
+                c, s = math.cos(f.yaw), math.sin(f.yaw)
+                for u in (-self.p.foot_length / 2 - m, self.p.foot_length / 2 + m):
+                    for v in (-self.p.foot_width / 2 - m, self.p.foot_width / 2 + m):
+                        pts.append((f.x + c * u - s * v, f.y + s * u + c * v))
+            px = (np.array(pts) - self.origin) / self.res
+            hull = cv2.convexHull(np.round(px * 16).astype(np.int32))
+            cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+            cv2.fillConvexPoly(zimg, hull, float(z), lineType=cv2.LINE_8, shift=4)
         fill = (mask > 0) & ~np.isfinite(self.height)
         if fill.any():
-            self.height[fill] = z
+            self.height[fill] = zimg[fill]
             self._pool()
 
     def _index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -449,6 +468,20 @@ class _Terrain:
         return np.where(inside, self.hmax[r, c], -1e3).max(axis=1)
 
 
+def evaluate_footholds(poses: np.ndarray, height: np.ndarray, origin: Sequence[float], resolution: float,
+                       planes: Sequence = (), params: PlannerParams = PlannerParams()
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Foothold check and height of (k, 3) sole poses (x, y, yaw) on a heightmap, as the planner does.
+
+    Returns:
+        ``(ok, z)``: (k,) whether each lies fully on one plane or flat patch, and its height (the
+        plane's where it is on one) [m].
+    """
+    terrain = _Terrain(np.asarray(height), origin, resolution, planes, params, 0.0)
+    ok, z, _ = terrain.footholds(np.asarray(poses, dtype=float).reshape(-1, 3))
+    return ok, z
+
+
 def _foot_beside(f: Footstep, spacing: float) -> Footstep:
     s = 1.0 if f.side == "right" else -1.0  # the other foot is to the left of a right foot
     return Footstep(other(f.side), f.x - math.sin(f.yaw) * s * spacing, f.y + math.cos(f.yaw) * s * spacing,
@@ -478,7 +511,7 @@ def within_limits(stance: Footstep, swing: Footstep, p: PlannerParams) -> bool:
 def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], height: np.ndarray | None = None,
                    origin: Sequence[float] | None = None, resolution: float = 0.02, planes: Sequence = (),
                    collides: Collision | None = None, params: PlannerParams = PlannerParams(),
-                   first: str | None = None) -> FootstepPlan:
+                   first: str | None = None, stood: Sequence[tuple[Footstep, Footstep]] = ()) -> FootstepPlan:
     """Plan footsteps from the current feet to a stance goal on a heightmap.
 
     Args:
@@ -491,6 +524,9 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
         collides: body-box check ``collides(x, y, yaw, z)`` (None: no obstacles beyond terrain).
         params: settings.
         first: the side that must swing first (None: either).
+        stood: earlier stances (pairs of soles, this frame) the robot stood on: like the current
+            feet, the unknown ground around them is taken as the floor they stood on (the start
+            stance, hidden from the laser by the robot's own body, is never seen otherwise).
 
     Returns:
         A :class:`FootstepPlan`; ``ok`` False with a one-line ``reason`` when no plan exists.
@@ -516,7 +552,11 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
                                                    f.y + s * S[:, 0] + c * S[:, 1]], axis=1)))
         under = np.concatenate(under)
         start_z = float(np.nanmedian(under)) if np.isfinite(under).any() else math.nan
-        terrain.assume_ground((left, right), start_z if math.isfinite(start_z) else z_feet)
+        z_here = start_z if math.isfinite(start_z) else z_feet
+        # Ground the robot stands or stood on is known to hold it, seen or not (heights: the
+        # remembered stances are given in the caller's z, like the feet).
+        terrain.assume_ground([(left, right, z_here)]
+                              + [(a, b, min(a.z, b.z) - (z_feet - z_here)) for a, b in stood])
     # The heightmap's heights are in its own frame; the feet's z is the caller's. Work in the
     # heightmap's heights and hand back footsteps in the caller's: shift by the difference.
     dz_frame = z_feet - start_z if math.isfinite(start_z) else 0.0

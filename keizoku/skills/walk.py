@@ -37,7 +37,9 @@ point, claiming only the head, so it can run in a ``Parallel`` beside a walk.
 
 from __future__ import annotations
 
+import collections
 import math
+import weakref
 from typing import Any
 
 import numpy as np
@@ -48,7 +50,7 @@ from keizoku.skills.base import (
     Category, Parameter, Phase, Skill, SkillBehaviour, Status, controller_ready, joints_below, planar_matrix,
     planar_pose, upright, wrap_angle)
 from keizoku.skills.footstep_planner import (
-    FootstepPlan, PlannerParams, body_box_check, plan_footsteps, soles_overlap)
+    FootstepPlan, PlannerParams, body_box_check, evaluate_footholds, plan_footsteps, soles_overlap)
 
 _GAIT = GaitParams()
 STEP_TIME_S = _GAIT.single_support_duration * (1 + _GAIT.double_support_ratio)  # 0.91 s
@@ -56,6 +58,21 @@ FEET_SPACING = _GAIT.feet_spacing
 LEG_LIMIT_C = 95.0  # refuse to start walking with a leg joint this hot (T_max is 100 C)
 CORRECTION_DEADBAND = (0.005, math.radians(0.3))  # m, rad: smaller errors are left alone
 LATERAL_REPAIR_STEP, LATERAL_REPAIR_MAX = 0.01, 0.10  # m
+
+
+# Stances the robot has stood on, per world model, in the map's (odometry-origin) frame: the ground
+# under and around them held the robot, though its own body hid it from the laser (the start
+# stance is never seen at all), so the planner may step there again (a walk back to the start).
+_STOOD: "weakref.WeakKeyDictionary[Any, collections.deque]" = weakref.WeakKeyDictionary()
+STOOD_MEMORY = 400
+
+
+def stood_on(world: Any) -> collections.deque:
+    """The remembered stances ((left, right) soles in the odometry-origin frame) of ``world``'s robot."""
+    mem = _STOOD.get(world)
+    if mem is None:
+        mem = _STOOD[world] = collections.deque(maxlen=STOOD_MEMORY)
+    return mem
 
 
 def stance_of(left: Footstep, right: Footstep) -> tuple[float, float, float]:
@@ -135,6 +152,8 @@ class WalkBehaviour(SkillBehaviour):
         self._planned: list[Footstep] = []  # the plan as sent, uncorrected (gait frame at plan time)
         self._carried: list[np.ndarray] = []  # correction each planned footstep carries now
         self._T_plan = np.eye(4)  # gait <- odom when planned
+        self._dz_frame = 0.0  # gait z minus map z
+        self._stance_seen = -1
 
     # --- frames ----------------------------------------------------------------------------------
     def goal_map(self) -> tuple[float, float, float] | None:
@@ -192,10 +211,12 @@ class WalkBehaviour(SkillBehaviour):
             size = (self.params["body_depth"], self.params["body_width"], self.params["body_height"])
             collides = body_box_check(cmap, size, self.params["body_forward"], self.params["foot_band"])
         plan = plan_footsteps(lo, ro, goal_o, height, origin, res, planes, collides, self.planner_params(),
-                              first=first)
+                              first=first, stood=tuple(stood_on(self.context.world)))
         plan.footsteps = transform_footsteps(plan.footsteps, T_go)
         self.last_plan = plan
         self._T_plan = T_go
+        # Map heights -> the controller's: the planner matched the ground under the feet.
+        self._dz_frame = min(left.z, right.z) - plan.start_z if math.isfinite(plan.start_z) else 0.0
         self.log.debug("%s: plan %s in %.3f s (%d expansions, %s)", self.name, "ok" if plan.ok else "failed",
                        plan.seconds, plan.expanded, "map" if hm is not None else "no map")
         return plan
@@ -269,17 +290,56 @@ class WalkBehaviour(SkillBehaviour):
             return
         corrected, carried = correct_footsteps(self._planned[k + 1:], remaining[0], applied.copy(), D,
                                                self.planner_params())
+        off = self._resnap(corrected, snap)
         self.controller.replace_footsteps(corrected)
         self._carried[k + 1:] = carried
         self.footsteps = [remaining[0]] + corrected
         self.corrections += 1
         self.feedback_message = (f"corrected {len(corrected)} footsteps by up to ({D[0]:+.3f}, {D[1]:+.3f} m, "
-                                 f"{math.degrees(D[2]):+.1f} deg) (Eq. 6.1)")
+                                 f"{math.degrees(D[2]):+.1f} deg) (Eq. 6.1)"
+                                 + (f"; {off} corrected footholds off their surface keep the planned height"
+                                    if off else ""))
         self.log.debug("%s: %s", self.name, self.feedback_message)
+
+    def _resnap(self, footsteps: list[Footstep], snap) -> int:
+        """Give corrected footsteps the height of the surface they now land on (in place).
+
+        The corrected landing is taken to the map with today's localization and checked as the
+        planner checks a foothold (on one plane or flat patch: then its plane's height, ch. 6
+        §2.2). One that no longer is keeps its planned height. Returns how many did not.
+        """
+        amap = snap.value("map") if self.params["use_map"] else None
+        hm = getattr(amap, "heightmap", None)
+        if hm is None or not footsteps:
+            return 0
+        T_og = np.linalg.inv(self._gait_from_odom(snap))
+        in_map = transform_footsteps(footsteps, T_og)
+        planes = snap.value("planes") or getattr(amap, "planes", ())
+        ok, z = evaluate_footholds(np.array([[f.x, f.y, f.yaw] for f in in_map]), hm.height, hm.origin,
+                                   hm.resolution, planes, self.planner_params())
+        off = 0
+        for i, f in enumerate(footsteps):
+            if ok[i] and abs(z[i] + self._dz_frame - f.z) < 0.05:  # a few cm: the same surface
+                footsteps[i] = Footstep(f.side, f.x, f.y, f.yaw, float(z[i]) + self._dz_frame)
+            else:
+                off += 1
+        return off
+
+    def _remember_stance(self, snap) -> None:
+        """Remember the feet now (both down) in the map's frame (see ``stood_on``)."""
+        left, right = self.controller.standing_feet()
+        mem = stood_on(self.context.world)
+        lo, ro = transform_footsteps([left, right], np.linalg.inv(self._gait_from_odom(snap)))
+        if mem and math.hypot(mem[-1][0].x - lo.x, mem[-1][0].y - lo.y) < 0.02 \
+                and math.hypot(mem[-1][1].x - ro.x, mem[-1][1].y - ro.y) < 0.02:
+            return
+        mem.append((lo, ro))
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> Status | None:
         snap = self.context.snapshot()
+        self._remember_stance(snap)
+        self._stance_seen = self.controller.landed_count
         goal = self._goal_in_gait(snap)
         if goal is None:
             self.feedback_message = "waiting for a goal"
@@ -297,6 +357,9 @@ class WalkBehaviour(SkillBehaviour):
             return self.fail(f"timed out after {self.now - self._sent_at:.1f} s with "
                              f"{len(c.remaining_footsteps())} footsteps left")
         snap = self.context.snapshot()
+        if c.support == "both" and c.landed_count != self._stance_seen:
+            self._stance_seen = c.landed_count
+            self._remember_stance(snap)
         goal = self._goal_in_gait(snap)
         if goal is None:
             self.feedback_message = "waiting for a goal"
