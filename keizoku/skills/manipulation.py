@@ -20,9 +20,10 @@ object (the approach direction), x = the direction the fingers extend.
   optional via poses, the pre-grasp stand-off, a straight Cartesian approach along the palm normal
   with the hand's Eq. 5.3 impedance on (the palm is commanded a few millimetres past the surface
   so contact, not the model, seats it), close, then a *tug test*: pull back a centimetre and
-  require the wrist F/T to feel the object hold the hand, then return to the grasp pose. A grasp counts only when the hand
-  reports ``holding`` and the tug is felt; otherwise it fails with a one-line reason (a missed
-  grasp carries no load, whatever the hand reports).
+  require the wrist F/T to feel the object hold the hand, then return to the grasp pose. A grasp
+  counts only when the hand reports ``holding`` and the tug is felt (on the valve rim: 40-55 N
+  against 0 +- 0.5 N on air); otherwise it fails with a one-line reason (a missed grasp carries
+  no load, whatever the hand reports). :class:`GraspParams` holds its timings and thresholds.
 
 No simulator import here; the object models (where the grasp frames are) belong to the skills.
 """
@@ -344,24 +345,3 @@ class ReachGrasp:
         self.c.release(self.side)
         self._enter("failed", now)
         return Status.FAILURE
-
-
-class HandQueue:
-    """Sends hand paths one after another as each finishes (release, retract, return ...)."""
-
-    def __init__(self, controller, side: str):
-        self.c, self.side = controller, side
-        self._queue: list[tuple[list[np.ndarray], list[float]]] = []
-
-    def push(self, waypoints: Sequence[np.ndarray], durations: Sequence[float]) -> None:
-        self._queue.append(([np.array(T, dtype=float) for T in waypoints], [float(d) for d in durations]))
-
-    def update(self) -> bool:
-        """Send the next path when the hand is free; True when everything has been done."""
-        if not self.c.hand_done(self.side):
-            return False
-        if self._queue:
-            wps, ds = self._queue.pop(0)
-            self.c.move_hand_path(self.side, wps, ds)
-            return False
-        return True
