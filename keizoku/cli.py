@@ -74,20 +74,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The best thing that exists until the main mission (door -> carry -> valve) does.
+    """The main job: the ``door_carry_valve`` mission through the executive, headless.
 
-    Runs the ``walk_to_goal`` mission through the executive (controller, skills, tree), headless,
-    with a Rerun recording and the summary JSON.
+    Opens the door while mapping the room, carries the box over the step to the second table,
+    turns the valve; prints the summary line (success, stop time) and writes the Rerun recording
+    and the summary JSON to ``--out``.
     """
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     record, summary_path = out / "demo.rrd", out / "demo_summary.json"
-    print("keizoku demo: mission walk_to_goal (the door->carry->valve mission is not built yet)")
-    run_args = build_parser().parse_args(["run", "walk_to_goal", "--record", str(record),
+    print(f"keizoku demo: mission {args.mission} (scene drc_indoor, seed {args.seed}), headless; this takes "
+          "a while (the whole robot is simulated, sensors, mapping and recognition included)", flush=True)
+    run_args = build_parser().parse_args(["run", args.mission, "--seed", str(args.seed), "--record", str(record),
                                           "--summary", str(summary_path)])
     rc = cmd_run(run_args)
     print(f"outputs: recording {record} (open with `rerun {record}`), summary {summary_path}")
     return rc
+
 
 def cmd_run(args: argparse.Namespace) -> int:
     import logging
@@ -104,7 +107,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     runner = Runner(args.mission, scene=args.scene, seed=args.seed, style=args.style, realtime=args.realtime,
                     record=args.record, resume=args.resume, sensors=not args.no_sensors,
                     checkpoint=args.checkpoint, checkpoint_period=args.checkpoint_period,
-                    max_seconds=args.max_seconds)
+                    max_seconds=args.max_seconds, thermal_limiter=not args.no_thermal_limiter)
     progress = ProgressLine(sys.stdout)
     try:
         try:
@@ -219,7 +222,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sim seconds between checkpoints (default 5)")
     p.add_argument("--max-seconds", type=_positive(float), default=None, metavar="T",
                    help="stop the mission after T sim seconds (default: the mission's)")
-    p.add_argument("--no-sensors", action="store_true", help="no lidar and camera (faster; nothing uses them yet)")
+    p.add_argument("--no-sensors", action="store_true",
+                   help="no lidar and camera (faster; no localization, map or recognition then)")
+    p.add_argument("--no-thermal-limiter", action="store_true",
+                   help="do not limit joint torques by the estimated temperatures")
     p.add_argument("-v", "--verbose", action="store_true", help="log task transitions to stderr")
     p.set_defaults(func=cmd_run)
 
@@ -231,6 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="run the main job headless (what `make demo` runs)")
     p.add_argument("--out", default="out")
+    p.add_argument("--mission", default="door_carry_valve", help="the mission (default: the main one)")
+    p.add_argument("--seed", type=_non_negative_int, default=0)
     p.set_defaults(func=cmd_demo)
 
     for name, module, help_text in PLUGGED_COMMANDS:

@@ -267,3 +267,17 @@ def test_realtime_mode_paces_to_the_wall_clock(tmp_path):
     assert summary.success and summary.realtime
     assert summary.wall_time_s >= 0.95 * (summary.sim_time_s - 0.05)
     assert summary.real_time_factor < 1.05
+
+
+def test_the_runner_hands_the_thermal_torque_limits_to_the_controller(tmp_path):
+    runner = Runner(walk_tree(tmp_path, 0.2), backend=flat())
+    runner.run_until(lambda r: r.tree.count >= 3, timeout=10.0)
+    th = runner.world.value("joint_temperature")
+    assert th is not None and runner.controller.torque_limits is not None
+    knee = list(th.names).index("right_knee")
+    from keizoku.robot.description import JOINT_NAMES
+
+    assert runner.controller.torque_limits[JOINT_NAMES.index("right_knee")] == pytest.approx(th.torque_limit[knee])
+    off = Runner(walk_tree(tmp_path, 0.2), backend=flat(), thermal_limiter=False)
+    off.run_until(lambda r: r.tree.count >= 3, timeout=10.0)
+    assert off.controller.torque_limits is None

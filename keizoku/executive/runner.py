@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from keizoku.control.wbc import ControlState, WholeBodyController
+from keizoku.robot.description import JOINT_NAMES
 from keizoku.executive.behaviours import OperatorStop, StopRequest
 from keizoku.executive.clock import MultiRateClock, Pacer, Rate, Worker
 from keizoku.executive.common import (
@@ -130,6 +131,9 @@ class Runner:
             recognisers of the mission's ``TARGETS`` (door, valve, box; all by default), in that
             order (the map places scans with the pose localization just wrote; the recognisers
             read the map).
+        thermal_limiter: hand the world model's per-joint torque limits (Eq. 3.14, from the
+            joint-temperature estimator) to the controller's thermal torque limiter every tree
+            tick (thesis ch. 3 §4-5): it acts only on a joint whose torque exceeds its limit.
         localization: ``fused`` (the default estimators above) or ``gait``: no localization
             estimator, so skills plan on the gait generator's odometry alone (the thesis's
             feed-forward baseline, ch. 6 §3.2).
@@ -144,10 +148,14 @@ class Runner:
                  resume: str | Path | None = None, backend: RobotIO | None = None, *, sensors: bool = True,
                  max_seconds: float | None = None, skills: SkillRegistry | None = None,
                  default_estimators: bool = True, localization: str = "fused",
-                 checkpoint: str | Path | None = None, checkpoint_period: float = 5.0):
+                 checkpoint: str | Path | None = None, checkpoint_period: float = 5.0,
+                 thermal_limiter: bool = True):
         if localization not in ("fused", "gait"):
             raise RunnerError(f"unknown localization {localization!r}; use fused or gait")
         self.localization = localization
+        self.thermal_limiter = bool(thermal_limiter)
+        self._limits_version = -1
+        self._limit_order: Any = None
         self.skills = skills if skills is not None else registry()
         self.mission = mission if isinstance(mission, Mission) else load_mission(mission, self.skills)
         self.style = Style(style)
@@ -349,7 +357,25 @@ class Runner:
             log.info("t=%.2f tree %s: %s%s", now, self.mission.name, self.root.status.value,
                      "" if self.root.status is Status.SUCCESS else f" ({self.tree.failure_reason()})")
 
+    def _apply_torque_limits(self) -> None:
+        entry = self.world.get("joint_temperature")
+        if entry is None or entry.version == self._limits_version:
+            return
+        self._limits_version = entry.version
+        th = entry.value
+        if self._limit_order is None:
+            index = {n: i for i, n in enumerate(th.names)}
+            self._limit_order = [index[n] for n in JOINT_NAMES]  # the controller's joint order
+        limits = th.torque_limit[self._limit_order]
+        if self._lock is not None:
+            with self._lock:
+                self.controller.set_torque_limits(limits)
+        else:
+            self.controller.set_torque_limits(limits)
+
     def _tick_tree(self) -> None:
+        if self.thermal_limiter:
+            self._apply_torque_limits()
         self.tree.tick()
         got = joint_temperatures(self.world.value("joint_temperature"))
         if got is not None and got[1].size:
