@@ -132,7 +132,7 @@ class LocalizationRecording:
     (the odometry origin placed where the robot stood), the ground truth as it is (scoring only).
 
     * ``world/truth/trajectory`` and ``world/{gait,vo,pf,pf_slam}/trajectory``: the base's path
-      (line strips, re-logged every ``strip_period``), ``world/{source}/pose``: the current heading;
+      (line strips, re-logged every ``strip_period``), ``world/{source}/pose``: the heading, as often;
     * ``world/map/gait`` and ``world/map/pf_slam``: the accumulated cloud placed once with the
       gait-only poses and once with the PF + SLAM poses (two ``MapBuilder`` s, the world model's own
       mapping, each fed its own pose): doubled walls with the first, straight ones with the second;
@@ -207,8 +207,9 @@ class LocalizationRecording:
                 e = pose_diff(matrix_to_pose(T), matrix_to_pose(true_T))
                 self.rec.log(f"errors/{s}/xy_m", rr.Scalars([float(math.hypot(e[0], e[1]))]))
                 self.rec.log(f"errors/{s}/yaw_deg", rr.Scalars([float(math.degrees(e[5]))]))
-                self.rec.log(f"world/{s}/pose", rr.Arrows3D(origins=[T[:3, 3]], vectors=[0.4 * T[:3, 0]],
-                                                            colors=[COLORS[s]]))
+                if t >= self._next_strip:
+                    self.rec.log(f"world/{s}/pose", rr.Arrows3D(origins=[T[:3, 3]], vectors=[0.4 * T[:3, 0]],
+                                                                colors=[COLORS[s]]))
             if t >= self._next_strip:
                 self._next_strip = t + self.strip_period
                 self._log_strips()
