@@ -123,6 +123,7 @@ def run_open_door(seed: int, offset=(0.0, 0.0, 0.0), max_seconds: float = 120.0,
         "unlatched_deg": math.degrees(node.unlatched), "strokes": node.strokes, "attempts": node.attempts,
         "fell": sim.fell(), "base_x": float(gt.base_position[0]), "door_x": sim.scene.params["door_x"],
         "sim_s": sim.time, "cpu_s": time.process_time() - t0,
+        "reach_executed": node.report.get("reach_executed"),
     }
     print(figures)
     for line in node.log_lines:

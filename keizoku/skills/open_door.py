@@ -201,8 +201,15 @@ CONTACT_N = 4.0  # N along the door normal on the wrist F/T: the palm touches th
 class OpenDoorBehaviour(SkillBehaviour):
     """The phases of the module docstring as a state machine, ticked by the tree (10 Hz)."""
 
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._reset()
+
     def initialise(self) -> None:
         super().initialise()
+        self._reset()
+
+    def _reset(self) -> None:
         self.stage = "idle"
         self.stage_t0 = 0.0
         self.deadline = math.inf
@@ -375,14 +382,25 @@ class OpenDoorBehaviour(SkillBehaviour):
         self.controller.set_hand_impedance(side, False)
         self.controller.release(side)
         self.controller.move_hand_path(side, plan.palms, plan.durations)
+        self._reach_plan, self._reach_obstacles, self._reach_hits = plan, d.obstacles(0.0), set()
         self._note(f"reach planned: {len(plan.palms)} waypoints, {plan.duration:.1f} s "
                    f"({1000 * plan.planning_time_s:.0f} ms OMPL)")
         self._go("reach", plan.duration + 3.0)
         return Status.RUNNING
 
     def _stage_reach(self) -> Status:
-        if not self.controller.hand_done(self.lever_hand):
+        # The controller tracks the plan's palm waypoints with whole-body IK, not its joints:
+        # check the *executed* arm (encoders) against the same door model as it goes.
+        side = self.lever_hand
+        self._measured_palm(side)
+        q = self.kin.arm_q(side)
+        self._reach_hits.update(self.planner.collisions(side, q, self._reach_obstacles, self_check=False))
+        if not self.controller.hand_done(side):
             return Status.RUNNING
+        dev = float(np.max(np.abs(q - self._reach_plan.joints[-1])))
+        self.report["reach_executed"] = {"contacts": sorted(self._reach_hits), "joint_deviation_rad": dev}
+        if self._reach_hits:
+            self._note(f"the executed reach touched {', '.join(sorted(self._reach_hits))} of the door model")
         self.controller.move_hand(self.lever_hand, self.door.grip(), 1.2)
         self._go("approach", 4.0)
         return Status.RUNNING
