@@ -146,6 +146,16 @@ def test_door_model_matches_the_recognised_frame():
     assert turned[2, 3] < -0.06  # the lever's free end goes down
     opened = g.grip(math.radians(30), 0.0)
     assert opened[0, 3] > 0.3  # away from the robot
+    # A door hinged on the other side is the mirror image (untested in a scene: none has one).
+    m = DoorGeometry(T, np.array([0.04, -0.835, 0.0]), DoorModel())
+    assert m.h == -1.0
+    mirror = np.diag([1.0, -1.0, 1.0])
+    for a, b in ((g.grip(), m.grip()), (g.grip(0.3, 0.9), m.grip(0.3, 0.9))):
+        assert b[:3, 3] == pytest.approx(mirror @ a[:3, 3])
+        assert b[:3, 2] == pytest.approx(mirror @ a[:3, 2])  # palm normals mirror
+    pg, ng = g.face_point(0.42, 0.5, 0.25)
+    pm, nm = m.face_point(0.42, 0.5, 0.25)
+    assert pm == pytest.approx(mirror @ pg) and nm == pytest.approx(mirror @ ng)
 
 
 def test_door_model_matches_the_scene_grip_site():
