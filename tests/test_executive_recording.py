@@ -35,7 +35,8 @@ def run(tmp_path_factory):
         """))
     rrd = d / "run.rrd"
     runner = Runner(tree, seed=0, record=rrd)
-    assert [e.name for e, _ in runner.estimators] == ["thermal", "localization", "map"]  # issue 5 d.
+    names = [e.name for e, _ in runner.estimators]
+    assert names[:3] == ["thermal", "localization", "map"], names  # localization by default, before the map
     runner.world.write("targets", {"valve": Target("valve", "valve", np.array([3.0, 0.5, 1.1, 0.0, 0.0, 0.3]),
                                                    np.diag([0.01, 0.04, 0.0025, 0.01, 0.01, 0.01]), 0.0, 3)}, 0.0)
     summary = runner.run()
@@ -98,8 +99,8 @@ def test_recording_rates_are_modest(run):
     assert max(len(r["Points3D:positions"]) for _, r in cloud) <= R.MAX_CLOUD_POINTS
     assert len(rows["/world/pose"]) <= T / R.POSE_PERIOD_S + 2
     assert len(rows["/world/odom/pose_sources/gait/trajectory"]) <= T / R.TRAJECTORY_PERIOD_S + 2
-    # the target is logged when its entry changes, not every tick
-    assert len(rows["/world/targets/valve"]) == 1
+    # the target is logged when the entry changes (the recognisers also write it), not every tick
+    assert 1 <= len(rows["/world/targets/valve"]) <= T / R.POSE_PERIOD_S + 2
 
 
 def test_recording_is_frame_consistent(run):

@@ -52,7 +52,9 @@ def test_a_run_writes_checkpoints_periodically_and_at_the_end(first_run):
     assert len(files) == C.DEFAULT_KEEP  # written every 2 s over ~10 s, pruned to the newest 3
     loaded = C.load_latest(first_run["ckpt"])
     assert loaded.report is None
-    assert set(loaded.estimator_states) == {"thermal", "localization", "map"}
+    assert {"thermal", "localization", "map"} <= set(loaded.estimator_states)
+    assert loaded.header["unpicklable_entries"] == []  # every entry is in it (pose_sources too)
+    assert "pose_sources" in loaded.entries
     assert loaded.stamp == pytest.approx(first_run["runner"].now, abs=0.01)  # the final one, at the end
     assert loaded.entries["map"].value.cloud.n == first_run["map"].cloud.n
 
