@@ -62,6 +62,8 @@ class DoorParams:
     edge_max: float = 0.30
     max_neighbours: float = 0.3  # points at the lever's standoff above/below it, per lever point
     bin: float = 0.05  # slab run histogram bin
+    reveal_band: tuple[float, float] = (0.015, 0.065)  # the reveal's points in front of the door face
+    reveal_min_points: int = 20
     seed: int = 0
 
 
@@ -227,8 +229,27 @@ def _door_from_lever(pts: np.ndarray, vp: np.ndarray, plane: VerticalPlane, u: n
     if np.count_nonzero(box) > params.max_neighbours * len(bar):
         return None
     # Lever axis: the bar spans the lever's length from the spindle towards the hinge.
-    u_axis = mid - side * M.HANDLE_LEVER_LENGTH / 2
+    u_lever = mid - side * M.HANDLE_LEVER_LENGTH / 2
     z_axis = float(np.median(z[bar]))
+    # Along the door the spindle lies anywhere the bar's known span allows around the points seen:
+    # uniform over the slack between the bar's length (with its end caps) and the extent seen.
+    slack = max(M.HANDLE_LEVER_LENGTH + 2 * M.HANDLE_LEVER_RADIUS - (b - a), 0.0)
+    s_lever = slack / 2 / math.sqrt(3) + 0.006
+    # The opening's latch-side reveal (the wall's side face beside a recessed door), sampled by
+    # every laser line over its height: the door model puts the spindle HANDLE_FROM_REVEAL from it.
+    latch = e0 if side == 1 else e1
+    rev = ((dl > params.reveal_band[0]) & (dl < params.reveal_band[1]) & (np.abs(ul - latch) < 0.08)
+           & (z >= 0.3) & (z <= 1.9) & (np.abs(z - z_axis) > 0.06))
+    u_reveal = math.nan
+    if np.count_nonzero(rev) >= params.reveal_min_points:
+        u_reveal = float(np.median(ul[rev])) + side * M.HANDLE_FROM_REVEAL
+    if math.isfinite(u_reveal) and abs(u_reveal - u_lever) <= 2.5 * s_lever + 0.01:
+        s_rev = 0.006
+        w_l, w_r = 1 / s_lever ** 2, 1 / s_rev ** 2
+        u_axis = (w_l * u_lever + w_r * u_reveal) / (w_l + w_r)
+        s_u = 1 / math.sqrt(w_l + w_r)
+    else:  # no reveal (a flush door) or one that does not fit the model: the lever alone
+        u_axis, s_u = u_lever, s_lever
     push = -local.normal
     origin = local.point(u_axis, z_axis)  # on the door's near face (the lever stands off it)
     T_door = M.frame_from_x(push, origin)
@@ -239,10 +260,6 @@ def _door_from_lever(pts: np.ndarray, vp: np.ndarray, plane: VerticalPlane, u: n
     n_surf = int(np.count_nonzero(around))
     spread = float(np.std(ul[around])) + 1e-3
     s_yaw = math.hypot(rms / (spread * math.sqrt(n_surf)), 0.003)
-    # Along the door the spindle lies anywhere the bar's known span allows around the points seen:
-    # uniform over the slack between the bar's length (with its end caps) and the extent seen.
-    slack = max(M.HANDLE_LEVER_LENGTH + 2 * M.HANDLE_LEVER_RADIUS - (b - a), 0.0)
-    s_u = slack / 2 / math.sqrt(3) + 0.006
     cov_local = np.diag([0.01 ** 2, s_u ** 2, 0.008 ** 2])
     R = T_door[:3, :3]
     cov = np.zeros((6, 6))
@@ -251,4 +268,5 @@ def _door_from_lever(pts: np.ndarray, vp: np.ndarray, plane: VerticalPlane, u: n
     cov[5, 5] = s_yaw ** 2
     return DoorDetection(T_door=T_door, T_hinge=T_hinge, cov=cov, width=float(width), lever_points=len(bar),
                          surface_points=n_surf, hinge_side=side,
-                         info={"plane_rms": rms, "lever_u": (a, b), "slab": (e0, e1), "zm": zm})
+                         info={"plane_rms": rms, "lever_u": (a, b), "slab": (e0, e1), "zm": zm, "u_lever": u_lever,
+                               "u_reveal": u_reveal, "reveal_points": int(np.count_nonzero(rev)), "s_u": s_u})

@@ -36,6 +36,9 @@ HANDLE_STANDOFF = 0.05  # lever centre line in front of the door face
 HANDLE_LEVER_LENGTH = 0.12  # spindle axis to lever tip
 HANDLE_LEVER_RADIUS = 0.011
 HANDLE_FROM_EDGE = 0.075  # lever axis from the panel's latch-side edge
+DOOR_LATCH_GAP = 0.03  # latch-side gap between the panel and the opening's side (reveal)
+#: Along the door, from the opening's latch-side reveal to the lever's axis.
+HANDLE_FROM_REVEAL = DOOR_LATCH_GAP + HANDLE_FROM_EDGE  # 0.105 m
 #: Along the door, from the lever's axis to the hinge axis (the lever's free end points there).
 HANDLE_TO_HINGE = DOOR_GAP + DOOR_WIDTH - HANDLE_FROM_EDGE  # 0.835 m
 HANDLE_HEIGHT_RANGE = (0.75, 1.3)  # m above the floor, where a lever handle is looked for
