@@ -146,3 +146,23 @@ def test_target_and_covariances_are_drawn_where_the_world_model_has_them(run):
     _, pose_cov = rows["/world/pose/covariance"][-1]
     half = np.asarray(pose_cov["Ellipsoids3D:half_sizes"][0])
     assert np.all(half > 0) and np.all(half < 0.2)  # a localized robot: centimetres, not metres
+
+
+def test_hand_paths_are_recorded_when_planned(tmp_path, monkeypatch):
+    """A plugin skill waving a hand (a base-frame palm path) on the flat floor, no sensors."""
+    from pathlib import Path
+
+    from keizoku.executive.plugins import PATH_ENV
+
+    plugin = Path(__file__).resolve().parent / "plugins" / "keizoku_wave"
+    monkeypatch.setenv(PATH_ENV, str(plugin))
+    rrd = tmp_path / "wave.rrd"
+    runner = Runner(plugin / "trees" / "wave.yaml", sensors=False, record=rrd)
+    assert runner.run().success
+    rows = _read(rrd)
+    path = rows.get("/world/gait/robot/base_link/hand_paths/right")
+    assert path, sorted(k for k in rows if "hand" in k)
+    strips = [r["LineStrips3D:strips"][0] for _, r in path if r.get("LineStrips3D:strips")]
+    assert strips and len(strips[0]) >= 3  # the palm's start and the wave's waypoints
+    # logged when planned, not every tick
+    assert len(path) <= 10

@@ -16,6 +16,8 @@ What is recorded:
   kinematics on the *measured* joints (encoders) with the controller's commanded base pose, under
   ``world/gait`` - 25 Hz;
 * the planned footsteps still to come, and the ones already landed (as planned), under ``world/gait``;
+* each hand's planned palm path (waypoints), when it changes: ``world/gait/hand_paths/{side}``, or
+  under the robot's base link for base-frame targets;
 * the stance goals of recognise-and-approach subtrees (map frame);
 * the fused pose (``world/pose``: heading arrow and its 2-sigma position ellipsoid, map frame) and the
   raw sources of ``pose_sources`` (``world/odom/pose_sources/{gait,vo,pf}`` in the odometry frame,
@@ -95,6 +97,7 @@ class MissionRecorder:
         self._targets_logged: set[str] = set()
         self._odom_logged: np.ndarray | None = None
         self._paths: dict[str, list] = {}
+        self._hand_motions: dict[str, Any] = {"left": None, "right": None}
         self._boards = [n.board for n in runner.tree.nodes if isinstance(n, (RecogniseWhileMoving, StopAndRecognise))]
         runner.tree.on_change.append(self._on_change)
         runner.on_tree_tick.append(self._on_tree_tick)
@@ -147,6 +150,7 @@ class MissionRecorder:
         self._log_frames(snap)
         self.rec.log_robot(poses, root="world/gait/robot")
         self._log_footsteps()
+        self._log_hand_paths()
         if force or now + 1e-9 >= self._next_pose:
             self._next_pose = now + POSE_PERIOD_S
             self._log_pose(snap, now, force)
@@ -248,6 +252,29 @@ class MissionRecorder:
                 cells = np.stack([X[ok], Y[ok], h[ok]], axis=1)
                 self.rec.log("world/odom/map/heightmap", rr.Points3D(
                     cells, colors=_height_colors(cells[:, 2]), radii=0.5 * HEIGHTMAP_STRIDE * hm.resolution))
+
+    def _log_hand_paths(self) -> None:
+        """Each hand's planned palm path (its waypoints), logged when the plan changes: under
+        ``world/gait`` for gait-frame targets, under the robot's base link for base-frame ones."""
+        hands = getattr(self.runner.controller, "hands", None)
+        motions = getattr(hands, "motions", None)
+        if motions is None:
+            return
+        for side in ("left", "right"):
+            m = motions.get(side)
+            if m is self._hand_motions[side]:
+                continue
+            old = self._hand_motions[side]
+            self._hand_motions[side] = m
+            for root in ("world/gait/hand_paths", "world/gait/robot/base_link/hand_paths"):
+                if old is not None or m is not None:
+                    self.rec.log(f"{root}/{side}", rr.Clear(recursive=True))
+            if m is None:
+                continue
+            root = "world/gait/robot/base_link/hand_paths" if m.frame == "base" else "world/gait/hand_paths"
+            pts = np.array([np.asarray(T)[:3, 3] for T in m.waypoints])
+            self.rec.log(f"{root}/{side}", rr.LineStrips3D([pts], colors=[[255, 80, 200]], radii=0.006))
+            self.rec.log(f"{root}/{side}/waypoints", rr.Points3D(pts[1:], colors=[[255, 80, 200]], radii=0.015))
 
     def _log_footsteps(self) -> None:
         gait = self.runner.controller.gait
