@@ -190,6 +190,8 @@ STANCE_X = -0.39  # feet midpoint behind the door face for the lever grasp [m]
 STANCE_Y = 0.30  # toward the hinge from the lever axis: the line the robot walks through on [m]
 SHOULDER = (-0.03, 0.24, 0.52)  # shoulder from the stance (x, |y|) and above the base [m]
 PREGRASP = 0.08  # stand-off of the pre-grasp along the palm normal [m]
+APPROACH_OVERSHOOT = 0.06  # the guarded approach goes this far past the recognised grip [m]
+APPROACH_SPEED = 0.06  # m/s along the palm normal
 PUSH_RADIUS = 0.42  # the push hand's contact on the door, from the hinge [m]
 PUSH_Z = 0.25  # above the handle: the contact height (shoulder - 0.25 m: a long reach) [m]
 REACH_MAX = 0.52  # horizontal shoulder-to-palm distance the push strokes stay within [m]
@@ -226,6 +228,7 @@ class OpenDoorBehaviour(SkillBehaviour):
         self._t_plan = 0.0
         self._stroke_to = 0.0
         self._corrections = 0
+        self._touch: float | None = None
 
     # --- helpers -----------------------------------------------------------------------------
     def _note(self, text: str) -> None:
@@ -401,13 +404,37 @@ class OpenDoorBehaviour(SkillBehaviour):
         self.report["reach_executed"] = {"contacts": sorted(self._reach_hits), "joint_deviation_rad": dev}
         if self._reach_hits:
             self._note(f"the executed reach touched {', '.join(sorted(self._reach_hits))} of the door model")
-        self.controller.move_hand(self.lever_hand, self.door.grip(), 1.2)
-        self._go("approach", 4.0)
+        # A guarded approach along the palm normal: up to APPROACH_OVERSHOOT past the recognised
+        # grip, stopping where the wrist F/T feels the lever (the recognised depth may be off by
+        # centimetres; the grasp tolerates 2 cm).
+        grip = self.door.grip()
+        end = grip.copy()
+        end[:3, 3] += APPROACH_OVERSHOOT * grip[:3, 2]
+        self.controller.set_hand_impedance(side, True)
+        self.controller.move_hand(side, end, (PREGRASP + APPROACH_OVERSHOOT) / APPROACH_SPEED)
+        self._touch: float | None = None
+        self._go("approach", (PREGRASP + APPROACH_OVERSHOOT) / APPROACH_SPEED + 3.0)
         return Status.RUNNING
 
     def _stage_approach(self) -> Status:
-        if not self.controller.hand_done(self.lever_hand) or self._elapsed() < 1.5:
+        side = self.lever_hand
+        z = self.door.grip()[:3, 2]
+        push = float(-self.controller.wrist_wrench(side)[:3] @ z)
+        if push > CONTACT_N:
+            hold = self.controller.palm_pose(side, "gait")
+            self.controller.move_hand(side, hold, 0.3)  # stay where the lever stopped the palm
+            self._touch = push
+            self._go("settle", 2.0)
             return Status.RUNNING
+        if not self.controller.hand_done(side):
+            return Status.RUNNING
+        self._go("settle", 2.0)  # no contact felt: close anyway, the hand's report decides
+        return Status.RUNNING
+
+    def _stage_settle(self) -> Status:
+        if not self.controller.hand_done(self.lever_hand) or self._elapsed() < 0.4:
+            return Status.RUNNING
+        self.controller.set_hand_impedance(self.lever_hand, False)
         self.controller.grasp(self.lever_hand)
         self._go("grasp", 2.0)
         return Status.RUNNING
@@ -419,17 +446,24 @@ class OpenDoorBehaviour(SkillBehaviour):
         side = self.lever_hand
         state = self.controller.hand_state(side)
         err = np.linalg.norm(self._measured_palm(side)[:3, 3] - self.door.grip()[:3, 3])
+        touch = "no contact felt" if self._touch is None else f"contact {self._touch:.0f} N"
         if state == "holding":
-            self._note(f"lever grasped ({100 * err:.1f} cm from the modelled grip by the encoders)")
+            # Haptic correction of the recognised door: the lever is where the hand holds it.
+            palm = self._measured_palm(side)
+            delta = palm[:3, 3] - self.door.grip()[:3, 3]
+            self.door.T[:3, 3] += delta
+            self.report["touch_correction_m"] = delta.tolist()
+            self._note(f"lever grasped ({touch}); the door model moved by "
+                       f"({100 * delta[0]:.1f}, {100 * delta[1]:.1f}, {100 * delta[2]:.1f}) cm to the held lever")
             self.controller.set_hand_impedance(side, True)
-            self._turn_start = self._measured_palm(side)
+            self._turn_start = palm
             phi = self.params["turn_deg"] * math.pi / 180
             d = self.door
             self.controller.move_hand_path(side, [d.grip(0.0, phi * k / 6) for k in range(1, 7)], [0.4] * 6)
             self._go("turn", 6.0)
             return Status.RUNNING
         reason = (f"missed grasp: the {side} hand closed on nothing at the lever (hand reports "
-                  f"'{state}'; the palm is {100 * err:.1f} cm from the recognised grip)")
+                  f"'{state}', {touch} on the approach; the palm is {100 * err:.1f} cm from the recognised grip)")
         self._note(reason)
         self.controller.release(side)
         back = self.controller.palm_pose(side, "gait")
