@@ -140,6 +140,25 @@ def test_stop_finishes_the_step_and_stands():
     assert abs(math.hypot(left.x - right.x, left.y - right.y) - wbc.params.gait.feet_spacing) < 0.02
 
 
+@pytest.mark.parametrize("into_walk_s", [2.3, 2.75])  # early and late in a step of steady walking
+def test_halt_lands_the_step_in_flight_and_rests_within_1_5_s(into_walk_s):
+    sim, wbc = make_robot("flat", 0)
+    assert step(sim, wbc, 1.5)
+    wbc.walk(towards(3.0)(*wbc.gait.standing_feet()))
+    assert step(sim, wbc, into_walk_s)
+    planned_next = wbc.gait.planned[0]  # the foot in flight (or about to be) lands where it was planned
+    wbc.halt()
+    wbc.stop()  # a skill's own stop after the halt must not add the step back
+    t0 = sim.time
+    while wbc.gait.walking and sim.time - t0 < 5.0:
+        assert step(sim, wbc, 0.02)
+    assert sim.time - t0 <= 1.5 and wbc.state.value == "standing"
+    assert step(sim, wbc, 2.0) and not sim.fell()
+    feet = {f.side: f for f in wbc.gait.standing_feet()}
+    assert math.hypot(feet[planned_next.side].x - planned_next.x, feet[planned_next.side].y - planned_next.y) < 1e-6
+    assert abs(feet["left"].x - feet["right"].x) > 0.1  # no step added to bring the feet together
+
+
 def test_replacing_footsteps_while_walking_changes_the_landings():
     sim, wbc = make_robot("flat", 2)
     assert step(sim, wbc, 2.0)

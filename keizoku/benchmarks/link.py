@@ -64,7 +64,7 @@ def bench_link(n_rtt: int = 10, n_stops: int = 3, realtime: bool = True) -> dict
             cid = client.send("forward 2 m" if k % 2 == 0 else "back 1 m")
             client.wait(cid, ("running",), 30)
             client.wait_for(lambda c: c.state is not None and "walking" in c.state.flags, 30)
-            time.sleep(1.2)  # well into the walk: a foot may be in the air
+            time.sleep(2.5)  # into steady walking (past the 1.4 s start double support): a foot may be in the air
             t_stop = time.time()
             sid = client.send("stop")
             client.wait(sid, timeout=30)

@@ -39,6 +39,7 @@ class GaitParams:
     single_support_timesteps: int = 10
     double_support_ratio: float = 0.3  # of the single support duration
     startend_double_support_ratio: float = 2.0
+    halt_end_double_support_ratio: float = 0.7  # the final double support after an operator's halt
     planned_timesteps: int = 60
     com_height: float = 1.02  # m above the support soles
     step_height: float = 0.06  # m, swing foot clearance
@@ -101,6 +102,8 @@ class GaitGenerator:
         self.t = 0.0
         self._velocity_cmd: tuple[float, float, float] | None = None
         self._pending: list[Footstep] | None = None
+        self._halting = False  # a halt() waiting for the next single support
+        self._halted = False  # the current plan ends with a halt
         self._swing_start: dict[str, tuple[float, np.ndarray]] = {}
         self._part_cache: tuple | None = None  # (trajectory, part t_start, _Part, t asked)
         self._key_cache: tuple | None = None  # (trajectory, t, support key) of the last step
@@ -149,8 +152,23 @@ class GaitGenerator:
     def stop(self) -> None:
         """Finish the step in progress, bring the other foot beside it, and stand."""
         self._velocity_cmd = None
+        if self._halting or self._halted:
+            return  # a halt is in effect: it already stops sooner
         if self.walking:
             self._replace_after_landing([])  # waits for the next single support if needed
+
+    def halt(self) -> None:
+        """Stop as soon as the foot in flight has landed and stand on the feet where they are.
+
+        An operator's stop: the step in progress is finished (the robot never freezes mid-swing)
+        but no step is added to bring the feet together, and the final double support (the CoM
+        moving to the middle of the feet) is ``halt_end_double_support_ratio`` single supports
+        instead of the walk's ``startend_double_support_ratio``. Rest comes within about one step.
+        """
+        self._velocity_cmd = None
+        if self.walking:
+            self._halting = True
+            self._replace_after_landing([])
 
     def replace_remaining(self, footsteps: Sequence[Footstep]) -> bool:
         """Replace the footsteps after the one in flight. Returns False if it must wait."""
@@ -324,20 +342,38 @@ class GaitGenerator:
         stance, landing = self._in_flight()
         if footsteps and footsteps[0].side == landing.side:
             footsteps = footsteps[1:]  # that foot is already in flight to its landing
-        if not footsteps:  # stop: the stance foot comes down beside the landing foot
+        halting = self._halting and not footsteps
+        if not footsteps and not halting:  # stop: the stance foot comes down beside the landing foot
             footsteps = [beside(landing, self.params.feet_spacing)]
         validate_sequence([stance, landing] + footsteps)
-        supports = self._supports([stance, landing] + footsteps, current.t_start, False)
-        first = supports[0]
-        elapsed = self.t - max(tr.t_start, current.t_start)
-        first.elapsed_ratio = current.elapsed_ratio + elapsed / (self.hp.single_support_duration * current.time_ratio)
-        first.time_ratio = current.time_ratio
-        supports[0] = first
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            self.trajectory = self.wpg.replan(supports, tr, self.t)
+        if halting:  # a shorter final double support for this plan only
+            self.hp.startend_double_support_ratio = self.params.halt_end_double_support_ratio
+        try:
+            if halting:
+                # PlaCo makes [stance, landing] into one final double support only; the step in
+                # flight must stay: its single support, then the final double support on both.
+                ss = self._supports([stance, landing, beside(landing, self.params.feet_spacing)],
+                                    current.t_start, False)[0]
+                supports = placo.Supports()
+                supports.append(ss)
+                supports.append(self._supports([stance, landing], current.t_start, False)[0])
+            else:
+                supports = self._supports([stance, landing] + footsteps, current.t_start, False)
+            first = supports[0]
+            elapsed = self.t - max(tr.t_start, current.t_start)
+            first.elapsed_ratio = current.elapsed_ratio + elapsed / (self.hp.single_support_duration
+                                                                     * current.time_ratio)
+            first.time_ratio = current.time_ratio
+            supports[0] = first
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self.trajectory = self.wpg.replan(supports, tr, self.t)
+        finally:
+            self.hp.startend_double_support_ratio = self.params.startend_double_support_ratio
         self.planned = [landing] + footsteps
         self._pending = None
+        self._halted = halting
+        self._halting = False
         return True
 
     def _velocity_footsteps(self, n: int = 4) -> list[Footstep]:
@@ -387,6 +423,8 @@ class GaitGenerator:
         self.planned = []
         self._velocity_cmd = None
         self._pending = None
+        self._halting = False
+        self._halted = False
 
 
 class _Part:

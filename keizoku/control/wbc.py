@@ -178,6 +178,10 @@ class WholeBodyController:
         """Finish the current step, bring the feet together and stand."""
         self.gait.stop()
 
+    def halt(self) -> None:
+        """Finish the step in flight and stand where the feet are (an operator's stop: rest within a step)."""
+        self.gait.halt()
+
     def move_hand(self, side: str, T_target: np.ndarray, duration: float, frame: str = "gait") -> None:
         """Move the palm to ``T_target`` (4x4, in ``frame``: "gait" or "base") over ``duration`` s."""
         self.move_hand_path(side, [T_target], [duration], frame)

@@ -386,6 +386,11 @@ class ControllerHandle:
         with self._lock:
             self._c.stop()
 
+    def halt(self) -> None:
+        """Finish the step in flight and stand on the feet where they are (operator stop)."""
+        with self._lock:
+            self._c.halt()
+
     def move_hand(self, side: str, T_target: np.ndarray, duration: float, frame: str = "gait") -> None:
         with self._lock:
             self._c.move_hand(side, T_target, duration, frame)

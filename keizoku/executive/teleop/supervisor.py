@@ -262,8 +262,8 @@ class Supervisor:
             self.paused = False
             self.book.set(cid, CommandState.FINISHED, now)
         elif k is Kind.ABORT:
+            self.controller.halt()
             self._halt_slots("aborted by the operator")
-            self.controller.stop()
             self.abort_reason = "aborted by the operator"
             self.book.set(cid, CommandState.FINISHED, now)
         elif k in (Kind.ACCEPT, Kind.REJECT) or (k is Kind.NEXT and self.proposal is not None):
@@ -314,7 +314,7 @@ class Supervisor:
             self.proposal = None
 
     def _stop(self, rec: CommandRecord, keep_task: bool) -> None:
-        self.controller.stop()  # handed to the controller in this executive tick
+        self.controller.halt()  # handed to the controller in this executive tick: rest within a step
         self.stop_handled_at[rec.id] = (self.ticks, self.now)
         self.stop_walls[rec.id] = {"handled": time.time()}
         self.book.set(rec.id, CommandState.STARTED, self.now)
@@ -329,7 +329,7 @@ class Supervisor:
         if rec is not None:
             self._stop(rec, keep_task=True)
         else:
-            self.controller.stop()
+            self.controller.halt()
             self._halt_slots("paused: link lost", keep_task=True)
 
     # --- starting things -------------------------------------------------------------------------
