@@ -260,6 +260,35 @@ class WholeBodyController:
             raise ValueError("cannot change posture while walking; stop first")
         self._com_height_target = POSTURES[name]
 
+    def lean(self, waist_pitch: float) -> None:
+        """Set the torso's waist-pitch posture target [rad] (0: upright; forward is positive).
+
+        Leaning moves the shoulders forward for a two-hand reach over a table (the box carry); the
+        CoM task moves the pelvis back to balance it. Skills ramp it: the target is applied at once.
+        """
+        joint = next(j for j in JOINTS if j.name == "waist_pitch")
+        if not math.isfinite(waist_pitch):
+            raise ValueError("waist pitch must be finite")
+        self.posture_task.set_joint("waist_pitch", float(min(max(waist_pitch, joint.lower), joint.upper)))
+
+    def set_elbow_hint(self, side: str, point: np.ndarray | None, weight: float = 0.3) -> None:
+        """Pull ``side``'s elbow softly toward ``point`` (gait frame; None removes the hint).
+
+        The arm has two joints more than a palm pose needs; without a hint the IK leaves the elbow
+        where the solve drifts it. A two-hand squeeze needs the elbows out, or the forearms, whose
+        wrist ends are flush with the palms, rest on the box's top edges. Weighted well below the
+        hand tasks, it shapes the arm without moving the palm.
+        """
+        hints = self.__dict__.setdefault("_elbow_hints", {})
+        task = hints.pop(side, None)
+        if task is not None:
+            self.solver.remove_task(task)
+        if point is None:
+            return
+        task = self.solver.add_position_task(f"{side}_elbow_link", np.asarray(point, dtype=float))
+        task.configure(f"{side}_elbow_hint", "soft", float(weight))
+        hints[side] = task
+
     def set_torque_limits(self, tau_max: np.ndarray | None) -> None:
         """Per-joint torque limits from the thermal estimator (None: no limiting)."""
         if tau_max is not None:

@@ -424,6 +424,16 @@ class ControllerHandle:
         with self._lock:
             self._c.go_to_posture(name)
 
+    def lean(self, waist_pitch: float) -> None:
+        """Waist-pitch posture target [rad] (0: upright): a forward lean for a reach over a table."""
+        with self._lock:
+            self._c.lean(waist_pitch)
+
+    def set_elbow_hint(self, side: str, point: np.ndarray | None, weight: float = 0.3) -> None:
+        """Pull the elbow softly toward a gait-frame point (None: remove): arm shape for a reach."""
+        with self._lock:
+            self._c.set_elbow_hint(side, point, weight)
+
     def set_torque_limits(self, tau_max: np.ndarray | None) -> None:
         with self._lock:
             self._c.set_torque_limits(tau_max)
