@@ -267,3 +267,22 @@ def test_target_map_is_immutable_and_pickles():
     world = WorldModel()
     world.write("targets", m, 1.0)
     assert world.snapshot().value("targets")["valve"] is t
+
+
+def test_door_target_is_kept_once_a_hand_holds_at_the_door():
+    from types import SimpleNamespace
+
+    rec = DoorRecogniser()
+    track = rec.tracks.setdefault("door", TargetTrack("door", "door_lever"))
+    track.add(1.0, np.array([2.0, -0.4, 1.0, 0.0, 0.0, 0.0]), np.eye(6) * 1e-4)
+    world = WorldModel()
+    far = SimpleNamespace(target_base_pose=np.eye(4))  # 2 m from the door: another grasp is not at the door
+    rec.update(SimpleNamespace(stamp=2.0, hand_state={"left": "holding", "right": "open"}), far, world)
+    assert rec.frozen_at is None
+    T = np.eye(4)
+    T[:3, 3] = [1.6, -0.2, 1.0]
+    near = SimpleNamespace(target_base_pose=T)
+    rec.update(SimpleNamespace(stamp=3.0, hand_state={"left": "open", "right": "holding"}), near, world)
+    assert rec.frozen_at == 3.0
+    rec.load_state_dict(rec.state_dict())
+    assert rec.frozen_at == 3.0 and "door" in rec.tracks

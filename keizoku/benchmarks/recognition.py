@@ -121,7 +121,8 @@ class RecognitionTrial:
 
 
 def run_recognition(scene: str, seed: int = 0, walk: Sequence[float] | None = None, look: Sequence[float] | None = None,
-                    stand_s: float = 3.0, settle_s: float = 2.0, after_walk_s: float = 0.5, kinds: Sequence[str] | None = None,
+                    stand_s: float = 3.0, settle_s: float = 2.0, after_walk_s: float = 0.5,
+                    kinds: Sequence[str] | None = None,
                     pose: str = "fused", max_walk_s: float = 20.0) -> RecognitionTrial:
     """Stand (and walk ``walk`` = (dx, dy, dyaw) after ``stand_s``) while recognising; score at the end.
 

@@ -8,9 +8,9 @@
   control tick (``period = 0``: images arrive in whichever frame completes them) and does
   nothing until an image is due. While it tracks the box (seen within ``track_s``) it searches
   only the window around the box's predicted image; otherwise the whole image, at ``search_hz``
-  (1 Hz: a whole-image corner search of a frame without a board costs up to 0.1 s). The camera pose is the world's fused ``pose`` (map <- base; the
-  controller's commanded base pose before localization writes one: the map frame is then the
-  gait frame) times ``base <- head_camera_optical`` from Pinocchio forward kinematics on the
+  (1 Hz: a whole-image corner search of a frame without a board costs up to 0.1 s). The camera
+  pose is the world's fused ``pose`` (map <- base; the controller's commanded base pose before
+  localization writes one: the map frame is then the gait frame) times ``base <- head_camera_optical`` from Pinocchio forward kinematics on the
   frame's measured joints (as visual odometry does, Eq. 4.1). While world ``carried_object``
   is set the box is in the robot's hands and is not re-recognised.
 
@@ -23,7 +23,10 @@ the simulator.
 
 A recogniser whose object is being moved by a skill (the door while ``open_door`` swings it; the
 map keeps the closed door's voxels beside the opening one's) can be paused with ``enabled =
-False``; the fused target then stays as it was. A few outlying detections are held back by the
+False``; the fused target then stays as it was. The door recogniser does so by itself (``frozen_at``)
+once a hand reports ``holding`` within ``hold_radius`` of the door target: measured in
+``door_valve`` seed 0, the door target drifted from 1.3 cm to 3.7 cm and 2.3 deg of error while the
+door swung open when it kept updating. A few outlying detections are held back by the
 track's gate; ``reset_after`` (3) consistent ones replace it.
 """
 
@@ -110,7 +113,8 @@ class _CloudRecogniser(Estimator):
         self.last_detection: Any = None
         self.last_error: str | None = None
 
-    def _detect(self, points: np.ndarray, viewpoint: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, str]] | None:
+    def _detect(self, points: np.ndarray,
+                viewpoint: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, str]] | None:
         """id -> (T_odom_target, cov, type) of one detection, or None."""
         raise NotImplementedError
 
@@ -170,9 +174,34 @@ class DoorRecogniser(_CloudRecogniser):
     name = "recognise_door"
     ids = ("door", "door_hinge")
 
-    def __init__(self, params: DoorParams | None = None, period: float | None = None):
+    def __init__(self, params: DoorParams | None = None, period: float | None = None, hold_radius: float = 1.5):
         super().__init__(period)
         self.params = params or DoorParams()
+        self.hold_radius = float(hold_radius)
+        self.frozen_at: float | None = None
+
+    def update(self, frame: SensorFrame, control: ControlInput | None, world: WorldModel) -> None:
+        # Once a hand has held something at the door (the lever), the door moves and the map,
+        # which never forgets the closed door's voxels, no longer shows it as it is: keep the
+        # target as recognised before the grasp.
+        if self.frozen_at is None and "door" in self.tracks:
+            holding = any(v == "holding" for v in (getattr(frame, "hand_state", None) or {}).values())
+            base = map_from_base(world, control) if holding else None
+            tgt = self.tracks["door"].target()
+            if base is not None and tgt is not None and \
+                    math.dist(base[0][:2, 3], tgt.pose[:2]) <= self.hold_radius:
+                self.frozen_at = float(frame.stamp)
+                log.info("%s: a hand holds something at the door; the door target is kept from now on", self.name)
+        if self.frozen_at is not None:
+            return
+        super().update(frame, control, world)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "frozen_at": self.frozen_at}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.frozen_at = state.get("frozen_at")
 
     def _detect(self, points, viewpoint):
         det = detect_door(points, viewpoint, self.params)

@@ -80,7 +80,8 @@ def _basis(n: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(n, e1)])
 
 
-def detect_valve(points: np.ndarray, viewpoint: np.ndarray, params: ValveParams = ValveParams()) -> ValveDetection | None:
+def detect_valve(points: np.ndarray, viewpoint: np.ndarray,
+                 params: ValveParams = ValveParams()) -> ValveDetection | None:
     """The valve wheel in a cloud, or None (see the module docstring).
 
     Raises:
