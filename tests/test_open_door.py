@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from keizoku.executive import Runner
-from keizoku.executive.loader import Mission
 from keizoku.executive.behaviours import FallGuard
+from keizoku.executive.loader import Mission
 from keizoku.sim.backend import SimBackend
 from keizoku.sim.scenes import door_angle
 from keizoku.skills.open_door import DoorGeometry, DoorModel
@@ -204,7 +204,7 @@ def test_arm_planner_reaches_the_pregrasp_around_the_door_model():
 def test_open_door_unlatches_opens_60_deg_without_falling(seed):
     """Seed 0 also walks through (1 m past the door plane); 1 and 2 stop at the open door (CPU budget)."""
     through = 1.0 if seed == 0 else 0.0
-    runner, node, f = run_open_door(seed, walk_through=through)
+    _, _, f = run_open_door(seed, walk_through=through)
     assert f["success"], f["reason"]
     assert not f["fell"]
     assert f["turned_deg"] >= 45.0 and f["unlatched_deg"] >= 3.0
@@ -218,7 +218,7 @@ def test_open_door_unlatches_opens_60_deg_without_falling(seed):
 @pytest.mark.slow
 def test_missed_grasp_is_detected_and_reported():
     """A door target 10 cm above the real handle: the hand closes on nothing, twice."""
-    runner, node, f = run_open_door(1, offset=(0.0, 0.0, 0.10), walk_through=0.0)
+    _, node, f = run_open_door(1, offset=(0.0, 0.0, 0.10), walk_through=0.0)
     assert not f["success"]
     assert "missed grasp" in f["reason"] and "closed on nothing" in f["reason"]
     assert node.attempts == 2

@@ -203,7 +203,7 @@ class Obstacles:
         T[:3, 3] = (p0 + p1) / 2
         self.items.append(Obstacle(name, fcl.CollisionObject(fcl.Capsule(float(radius), L), _tf(T))))
 
-    def extend(self, other: "Obstacles") -> None:
+    def extend(self, other: Obstacles) -> None:
         self.items.extend(other.items)
 
 
@@ -297,7 +297,9 @@ class ArmPlanner:
              goal_q: np.ndarray | None = None) -> ArmPlan:
         """A collision-free joint-space motion of ``side``'s arm from its current joints to a
         configuration putting the palm at ``goal_palm`` (gait frame). Raises :class:`PlanningError`."""
-        from ompl import base as ob, geometric as og, util as ou
+        from ompl import base as ob
+        from ompl import geometric as og
+        from ompl import util as ou
 
         kin = self.kin
         lo, hi = kin.limits(side)

@@ -50,9 +50,23 @@ import numpy as np
 
 from keizoku.control.footsteps import footsteps_towards
 from keizoku.control.hands import _exp, _rotvec
-from keizoku.skills.arm_planning import ArmKinematics, ArmPlanner, Obstacles, PlanningError
+from keizoku.skills.arm_planning import (
+    ArmKinematics,
+    ArmPlanner,
+    Obstacles,
+    PlanningError,
+)
 from keizoku.skills.base import (
-    Category, Parameter, Phase, Skill, SkillBehaviour, Status, controller_ready, upright, wrap_angle)
+    Category,
+    Parameter,
+    Phase,
+    Skill,
+    SkillBehaviour,
+    Status,
+    controller_ready,
+    upright,
+    wrap_angle,
+)
 from keizoku.skills.walk import STEP_TIME_S, stance_of
 from keizoku.world_model.types import pose6_to_matrix
 
@@ -707,7 +721,7 @@ class OpenDoorBehaviour(SkillBehaviour):
     def _stage_through(self) -> Status:
         if self._elapsed() < 0.5 or not self._walk_done():
             return Status.RUNNING
-        dd, a = self._stance_error(self._through_goal)
+        dd, _ = self._stance_error(self._through_goal)
         if dd > 0.08:
             return self.fail(f"walked through but stopped {dd:.2f} m from the goal beyond the door")
         self._note("through the door")
