@@ -15,6 +15,7 @@ BENCHMARKS: dict[str, str] = {
     "world": "keizoku.benchmarks.world:bench_world",
     "executive": "keizoku.benchmarks.executive:bench_executive",
     "thermal": "keizoku.benchmarks.thermal:bench_thermal",
+    "recognition": "keizoku.benchmarks.recognition:bench_recognition",
     "link": "keizoku.benchmarks.link:bench_link",
     "all": "keizoku.benchmarks.suite:bench_all",
 }

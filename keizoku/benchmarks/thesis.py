@@ -103,8 +103,10 @@ THERMAL_ESTIMATE = Experiment(name="thermal_estimate", description="thermal esti
 def recognition_trial(seed: int, options: dict[str, Any]) -> dict[str, Any]:
     from keizoku.benchmarks import recognition
 
-    out = dict(recognition.detection_experiment(seed=seed, **options))
-    out.setdefault("success", True)
+    walk = tuple(options.get("walk", (1.2, 0.0, 0.0)))
+    out = dict(recognition.bench_recognition(seeds=(seed,), walk=walk))
+    out["success"] = all(out[p]["walking_detections"] > 0 for p in ("fused", "gait"))
+    out["reason"] = "" if out["success"] else "the valve was not detected while walking"
     return out
 
 
