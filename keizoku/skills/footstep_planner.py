@@ -66,6 +66,10 @@ class PlannerParams:
         flat_tolerance: height range of a foothold's cells off any plane [m] (the stabilizer's
             +-4 cm landing tolerance, ch. 6 §2.1, less the map's noise).
         plane_tolerance: a cell belongs to a plane when within this of it [m].
+        bump_tolerance, drop_tolerance: a foothold is on a plane when its cells' median is
+            within ``plane_tolerance`` of it, no cell rises above it by more than
+            ``bump_tolerance`` and none drops below it by more than ``drop_tolerance`` (an edge;
+            shallower dips are taken for map noise under a plane fitted on the whole cloud) [m].
         edge_margin: the sole rectangle checked is grown by this [m] (keeps heels off edges).
         swing_clearance: the swing foot's path may pass over terrain at most this much above the
             higher of its two ends [m] (the controller lifts the swing foot 6 cm above the higher
@@ -98,6 +102,8 @@ class PlannerParams:
     climb_height: float = 0.04
     flat_tolerance: float = 0.03
     plane_tolerance: float = 0.025
+    bump_tolerance: float = 0.03
+    drop_tolerance: float = 0.08
     edge_margin: float = 0.01
     swing_clearance: float = 0.05
     foot_gap: float = 0.02
@@ -163,7 +169,7 @@ def actions(p: PlannerParams) -> np.ndarray:
 
 
 def body_box_check(collision_map, size: Sequence[float] = (0.40, 0.62, 1.75), forward: float = 0.0,
-                   foot_band: float = 0.20, T_frame: np.ndarray | None = None) -> Collision:
+                   foot_band: float = 0.22, T_frame: np.ndarray | None = None) -> Collision:
     """A :data:`Collision` callable on a python-fcl map (``mapping.CollisionMap`` or ``AccumulatedMap``).
 
     The body is a box (§4.6.2) ``size`` (depth, width, height) standing on the support height,
@@ -290,8 +296,8 @@ class _Terrain:
                  p: PlannerParams, default_z: float):
         self.p = p
         self.default_z = default_z
-        # Samples 2 cells apart over the sole read 3 x 3 pooled maps (max, min, all-known, one
-        # label), so every cell under the sole is covered at a ninth of the gathers.
+        # Samples 2 cells apart over the sole read 3 x 3 pooled maps (max, min, all known), so
+        # every cell under the sole is covered at a ninth of the gathers.
         self.samples = sole_samples(p.foot_length + 2 * p.edge_margin, p.foot_width + 2 * p.edge_margin,
                                     2.0 * resolution if height is not None else 1.0)
         self.dist = None
@@ -301,7 +307,8 @@ class _Terrain:
         self.height = _despeckle(np.asarray(height, dtype=np.float32))
         self.origin = np.asarray(origin, float)
         self.res = float(resolution)
-        self.labels, self.planes = plane_labels(self.height, self.origin, self.res, planes, p.plane_tolerance)
+        # Cells near a plane (within the drop tolerance: the foothold test below is the strict one).
+        self.labels, self.planes = plane_labels(self.height, self.origin, self.res, planes, p.drop_tolerance)
         # Plane coefficients for z = a x + b y + c.
         self.coef = np.array([[-pl.normal[0] / pl.normal[2], -pl.normal[1] / pl.normal[2],
                                -pl.offset / pl.normal[2]] for pl in self.planes]).reshape(-1, 3)
@@ -315,17 +322,16 @@ class _Terrain:
         self.known3 = cv2.erode(known.astype(np.uint8), k, borderValue=0) > 0
         self.hmax = cv2.dilate(np.where(known, self.height, -1e3).astype(np.float32), k)
         self.hmin = cv2.erode(np.where(known, self.height, 1e3).astype(np.float32), k)
-        lab = self.labels.astype(np.float32)
-        lmin = cv2.erode(lab, k, borderValue=-1.0)
-        lmax = cv2.dilate(lab, k, borderValue=-1.0)
-        self.label3 = np.where(lmin == lmax, lmin, -1).astype(np.int32)
 
-    def assume_ground(self, stances: Sequence[tuple[Footstep, Footstep, float]]) -> None:
-        """Take the unknown cells under and between each stance's soles (grown by
-        ``standing_margin``) as ground at that stance's height (third element)."""
+    def assume_ground(self, stances: Sequence[tuple[Footstep, Footstep, float]], margin: float | None = None,
+                      known_too: bool = False) -> None:
+        """Take the unknown cells under and between each stance's soles (grown by ``margin``,
+        default ``standing_margin``) as ground at that stance's height (third element);
+        ``known_too``: the known cells as well (the soles the robot stands on now: whatever the
+        map holds there, remnants of its own legs or noise, the ground is where its feet are)."""
         if self.height is None or not stances:
             return
-        m = self.p.standing_margin
+        m = self.p.standing_margin if margin is None else margin
         mask = np.zeros(self.height.shape, np.uint8)
         zimg = np.zeros(self.height.shape, np.float32)
         for a, b, z in stances:
@@ -339,7 +345,7 @@ class _Terrain:
             hull = cv2.convexHull(np.round(px * 16).astype(np.int32))
             cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
             cv2.fillConvexPoly(zimg, hull, float(z), lineType=cv2.LINE_8, shift=4)
-        fill = (mask > 0) & ~np.isfinite(self.height)
+        fill = (mask > 0) & (known_too | ~np.isfinite(self.height))
         if fill.any():
             self.height[fill] = zimg[fill]
             self._pool()
@@ -374,15 +380,30 @@ class _Terrain:
         known = (inside & self.known3[r, cc]).all(axis=1)
         hi = self.hmax[r, cc].max(axis=1)
         lo = self.hmin[r, cc].min(axis=1)
-        lab = np.where(inside, self.label3[r, cc], -1)
-        l0 = lab[:, 0]
-        on_plane = known & (l0 >= 0) & (lab == l0[:, None]).all(axis=1)
+        # On a plane: the plane the sole's centre cell is near (its polygon, within the wide
+        # tolerance), the median of the sole's cells within plane_tolerance of it, nothing under
+        # the sole rising above it by more than bump_tolerance and nothing dropping below it by
+        # more than drop_tolerance (an edge: a step's is 10-15 cm). Shallower dips are the map's,
+        # not the floor's (scans placed with a pose a few cm off while stepping down leave such
+        # stripes): the plane, fitted on the whole accumulated cloud, is the better height
+        # (ch. 6 §2.2).
+        ci, cr, ccc = self._index(poses[:, :2])
+        l0 = np.where(ci, self.labels[cr, ccc], -1)
+        h = np.where(inside, self.height[r, cc], np.nan)
+        with np.errstate(invalid="ignore"):
+            med = np.median(h, axis=1)
         flat = known & (hi - lo <= self.p.flat_tolerance)
         z = np.where(known, 0.5 * (hi + lo), np.nan)
+        on_plane = known & (l0 >= 0)
         if self.coef.size:
             cf = self.coef[np.maximum(l0, 0)]
             zp = cf[:, 0] * poses[:, 0] + cf[:, 1] * poses[:, 1] + cf[:, 2]
+            with np.errstate(invalid="ignore"):
+                on_plane &= ((np.abs(med - zp) <= self.p.plane_tolerance) & (hi <= zp + self.p.bump_tolerance)
+                             & (lo >= zp - self.p.drop_tolerance))
             z = np.where(on_plane, zp, z)
+        else:
+            on_plane[:] = False
         ok = on_plane | flat
         why = np.where(ok, 0, np.where(~known, 1, 2)).astype(np.int8)
         return ok, z, why
@@ -550,11 +571,19 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
             S = sole_samples(p.foot_length, p.foot_width, 0.02)
             under.append(terrain.heights(np.stack([f.x + c * S[:, 0] - s * S[:, 1],
                                                    f.y + s * S[:, 0] + c * S[:, 1]], axis=1)))
+        per_foot = [float(np.nanmedian(u)) if np.isfinite(u).any() else math.nan for u in under]
         under = np.concatenate(under)
         start_z = float(np.nanmedian(under)) if np.isfinite(under).any() else math.nan
+        ok_feet, z_feet_map, _ = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (left, right)]))
+        if ok_feet.all() and abs(z_feet_map[0] - z_feet_map[1]) < 0.02:
+            start_z = float(np.mean(z_feet_map))  # on a plane: its height (ch. 6 §2.2), not the cells'
         z_here = start_z if math.isfinite(start_z) else z_feet
+        level = all(math.isfinite(z) for z in per_foot) and abs(per_foot[0] - per_foot[1]) < 0.02 \
+            and abs((left.z - right.z)) < 0.02
         # Ground the robot stands or stood on is known to hold it, seen or not (heights: the
         # remembered stances are given in the caller's z, like the feet).
+        if level:  # both feet on one level: the ground under them is where they are
+            terrain.assume_ground([(left, right, z_here)], margin=0.0, known_too=True)
         terrain.assume_ground([(left, right, z_here)]
                               + [(a, b, min(a.z, b.z) - (z_feet - z_here)) for a, b in stood])
     # The heightmap's heights are in its own frame; the feet's z is the caller's. Work in the

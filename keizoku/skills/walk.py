@@ -7,7 +7,8 @@ remaining landings from the localization error as it goes (thesis §4.6.2, ch. 6
   world ``map``'s heightmap (the *remembered* map, never only the newest scan: a carried box that
   hides the feet from the laser changes nothing, ch. 6 §2.6), footholds snapped to the detected
   ``planes`` (ch. 6 §2.2) and refused across edges, a body box checked against the map's
-  python-fcl octree with a 0.2 m foot band so steps are stepped on, not avoided (§4.6.2). The map
+  python-fcl octree with a 0.22 m foot band so steps are stepped on, not avoided (§4.6.2: the
+  map's default band is 0.2 m, but a 15 cm step fills 5 cm octree cells up to 0.2 m). The map
   is in the odometry-origin frame; ``odom_correction`` (map <- odom) and
   ``SkillContext.gait_from_map`` (gait <- map) take the feet there and the footsteps back.
 * **Unknown terrain policy**: with a map, cells never observed (and beyond the hole filling) are
@@ -231,6 +232,10 @@ class WalkBehaviour(SkillBehaviour):
         left, right = self.controller.standing_feet()
         plan = self._plan(left, right, self.goal_map(), snap)
         if not plan.ok:
+            if self._attempts:
+                d, a = self._error(goal_gait)
+                return self.fail(f"{plan.reason} (re-planning {d:.2f} m and {math.degrees(a):.1f} deg "
+                                 f"from the goal after {self._attempts} plan{'s' if self._attempts > 1 else ''})")
             return self.fail(plan.reason)
         if not plan.footsteps:
             self.feedback_message = "already at the goal"
@@ -428,8 +433,8 @@ class WalkSkill(Skill):
         Parameter("body_height", "float", 1.75, "body box height above the soles [m]"),
         Parameter("body_forward", "float", 0.0, "body box centre ahead of the stance midpoint [m] "
                   "(more when carrying)"),
-        Parameter("foot_band", "float", 0.20, "band above the soles left out of the collision check [m] "
-                  "(steps are stepped on, §4.6.2)"),
+        Parameter("foot_band", "float", 0.22, "band above the soles left out of the collision check [m] "
+                  "(steps are stepped on, §4.6.2; above the 0.16 m highest step and its 5 cm octree cells)"),
     )
     preconditions = (controller_ready, joints_below(LEG_LIMIT_C, ("hip", "knee", "ankle")))
     hold_conditions = (upright,)
