@@ -292,6 +292,29 @@ def test_snapshots_are_read_only_and_do_not_change_as_the_map_grows():
     assert np.array_equal(snap.heightmap.observed, hm, equal_nan=True)
 
 
+def test_reused_state_arrays_match_a_map_that_never_published():
+    """The ping-pong copy-on-write reuses a released snapshot's state array (copying only the
+    slots changed since); held snapshots keep their values, and the state equals a map built
+    with no snapshots at all."""
+    rng = np.random.default_rng(3)
+    batches = [rng.uniform(-1.0, 1.0, (800, 3)) * (1.0 + 0.2 * i) for i in range(12)]  # no growth
+    plain = M.VoxelMap(max_voxels=10**7)
+    pub = M.VoxelMap(max_voxels=10**7)
+    held, reused = [], 0
+    for i, b in enumerate(batches):
+        plain.insert(b, float(i))
+        spare_id = None if pub._spare is None else id(pub._spare)  # id: holding it would block reuse
+        pub.insert(b, float(i))
+        reused += id(pub._state) == spare_id
+        snap = pub.snapshot(float(i))
+        if i % 3 == 0:  # kept: its array must never be reused or written
+            held.append((snap, snap.state().copy()))
+        del snap  # released: its array comes back as the next state
+        assert np.array_equal(pub.flat()[1], plain.flat()[1])
+    for snap, state in held:
+        assert np.array_equal(snap.state(), state)
+    assert reused >= 3  # reuse taken (not after a held snapshot, nor while the map is small)
+
 def test_memory_stays_bounded_on_a_long_synthetic_run():
     cap = 60_000
     vm = M.VoxelMap(voxel_size=0.025, max_voxels=cap, evict_to=0.75)

@@ -29,9 +29,11 @@ Pipeline, pure functions over numpy arrays with thin stateful wrappers:
    snapshot's occupied voxels, with a body-box query that ignores a band above the soles (§4.6.2:
    steps are stepped on, not avoided).
 7. :class:`AccumulatedMap`: the immutable value written to world ``"map"`` once per revolution.
-   It shares the voxel arrays read-only with the builder, which copies the 4 bytes per voxel of
-   mutable state before it next changes them (copy-on-write): publishing costs views, a
-   heightmap copy, and one state copy at the next integration.
+   It shares the voxel arrays read-only with the builder, which never writes an array a snapshot
+   holds (copy-on-write): publishing costs views and a heightmap copy; the next integration
+   writes into the state array of the snapshot before, brought up to date by copying the slots
+   changed since (ping-pong, :meth:`VoxelMap._unshare`), or copies the 4 B/voxel state if a
+   reader still holds that one.
 
 Frames: everything is in the odometry-origin frame ("odom") unless a name says otherwise; the
 robot's own geometry is computed in ``base_link``. Units SI. Nothing here imports MuJoCo or the sim.
@@ -42,6 +44,7 @@ from __future__ import annotations
 import bisect
 import functools
 import math
+import sys
 import threading
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -989,6 +992,8 @@ class VoxelMap:
     copy-on-write scheme by blocks ends up copying most blocks anyway; with 4 bytes of mutable
     state per voxel the whole of it is copied once per published snapshot (2.6 MB at 660k voxels),
     cheaper than per-block bookkeeping, and every update is one flat vectorised gather/scatter.
+    Usually not even that: once the snapshot before the newest is released, its array is reused
+    and only the slots written since are copied into it (:meth:`_unshare`).
 
     Args:
         voxel_size: voxel edge [m].
@@ -996,6 +1001,8 @@ class VoxelMap:
         evict_to: fraction of the cap kept by an eviction.
         max_count: centroid saturation count (<= 255; see :class:`MapParams`).
     """
+
+    _spare: np.ndarray | None = None  # class defaults: maps pickled before the spare existed
 
     def __init__(self, voxel_size: float = 0.025, max_voxels: int = 2_000_000, evict_to: float = 0.75,
                  max_count: int = 32):
@@ -1013,6 +1020,39 @@ class VoxelMap:
         self._state = np.zeros(capacity, np.uint32)
         self._seen = np.zeros(capacity, np.float32)
         self._scratch = np.zeros(capacity, np.int32)
+        self._shared = False
+        self._drop_spare()
+
+    def _drop_spare(self) -> None:
+        # The state array of the snapshot before the newest (see _unshare), and the slots written
+        # into the current state since the two last agreed.
+        self._spare: np.ndarray | None = None
+        self._dirty: list[np.ndarray] = []
+        self._dirty_n = 0
+
+    def _unshare(self) -> None:
+        """Make the state writable without touching what a published snapshot holds.
+
+        Copy-on-write by ping-pong: the builder keeps the state array of the snapshot before the
+        newest one. Once no snapshot holds it any more (its reference count says only this map does;
+        the world keeps one ``map`` value), it is brought up to date by copying just the slots
+        written since (one revolution's voxels, ~20k) and becomes the current state again, instead
+        of copying all of it (4 B x 1.5 M voxels per revolution). If a reader still holds it (a
+        plane worker, a checkpoint being written, a test), the whole state is copied as before.
+        """
+        spare = self._spare
+        # Two references when free: self._spare and getrefcount's own argument.
+        if spare is not None and spare.size == self._state.size and sys.getrefcount(spare) <= 3:
+            del spare
+            if self._dirty:
+                d = np.concatenate(self._dirty) if len(self._dirty) > 1 else self._dirty[0]
+                self._spare[d] = self._state[d]
+            self._spare, self._state = self._state, self._spare
+        else:
+            del spare
+            self._spare = self._state
+            self._state = self._state.copy()
+        self._dirty, self._dirty_n = [], 0
         self._shared = False
 
     def __len__(self) -> int:
@@ -1038,6 +1078,7 @@ class VoxelMap:
         self._state, self._seen = grown(self._state), grown(self._seen)
         self._scratch = np.zeros(cap, np.int32)
         self._shared = False
+        self._drop_spare()
 
     def insert(self, points: np.ndarray, stamp: float, robot_xy: np.ndarray | None = None) -> int:
         """Add (m, 3) points observed at ``stamp``; returns how many voxels were created.
@@ -1086,9 +1127,13 @@ class VoxelMap:
         packed[:, :3] = np.clip(np.rint(mean), -OFFSET_STEPS, OFFSET_STEPS).astype(np.int8).view(np.uint8)
         packed[:, 3] = total
         if self._shared:  # copy-on-write: a snapshot holds the current state array
-            self._state = self._state.copy()
-            self._shared = False
+            self._unshare()
         self._state[uniq] = packed.view(np.uint32).reshape(-1)
+        if self._spare is not None:  # remember what the spare lacks (bounded: else forget it)
+            self._dirty.append(uniq)
+            self._dirty_n += uniq.size
+            if self._dirty_n > self.n // 4:
+                self._drop_spare()
         if self.n > self.max_voxels:
             self.evict(int(self.max_voxels * self.evict_to), robot_xy)
         return n_new
@@ -1390,19 +1435,31 @@ class HeightGrid:
                 del self.store[keys[int(idx)]]
         return True
 
-    def insert(self, points: np.ndarray, stamp: float) -> None:
-        """Merge (m, 3) points (already cut at the ceiling) into the window's cells."""
+    def insert(self, points: np.ndarray, stamp: float, keep: np.ndarray | None = None) -> None:
+        """Merge (m, 3) points (already cut at the ceiling) into the window's cells.
+
+        Args:
+            points: (m, 3) points in the odometry frame.
+            stamp: their time [s].
+            keep: optional (m,) mask of the points to use (the ceiling cut, applied here with the
+                window test so only the heights are gathered, not the points).
+        """
         if self.origin_ij is None or len(points) == 0:
             return
         r = self.resolution
-        col = np.floor(points[:, 0] * (1.0 / r)).astype(np.int64) - self.origin_ij[0]
-        row = np.floor(points[:, 1] * (1.0 / r)).astype(np.int64) - self.origin_ij[1]
+        col = np.floor(points[:, 0] * (1.0 / r)).astype(np.int64)
+        col -= self.origin_ij[0]
+        row = np.floor(points[:, 1] * (1.0 / r)).astype(np.int64)
+        row -= self.origin_ij[1]
         ok = (col >= 0) & (col < self.n) & (row >= 0) & (row < self.n)
+        if keep is not None:
+            ok &= keep
         if not ok.all():
-            col, row, points = col[ok], row[ok], points[ok]
-            if len(points) == 0:
+            col, row, z = col[ok], row[ok], points[ok, 2]
+            if len(z) == 0:
                 return
-        z = points[:, 2]
+        else:
+            z = points[:, 2]
         cell = row * self.n + col
         uniq, g = group_ids(cell, self._scratch)
         k = uniq.size
@@ -1905,8 +1962,7 @@ class MapAccumulator:
         self.grid.follow(robot_position[:2])
         self.voxels.insert(points, stamp, robot_position[:2])
         if len(points):
-            below = points[:, 2] < self._ceiling
-            self.grid.insert(points[below] if not below.all() else points, stamp)
+            self.grid.insert(points, stamp, points[:, 2] < self._ceiling)
         self.stamp = max(self.stamp, float(stamp))
         self.scans += int(scans)
 
