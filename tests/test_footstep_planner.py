@@ -70,7 +70,8 @@ def assert_walkable(steps, over: tuple[float, float] | None = None):
     feet = {"left": LEFT, "right": RIGHT}
     for f in steps:
         stance = feet["right" if f.side == "left" else "left"]
-        crosses = over is not None and min(stance.x, f.x) < over[0] and max(stance.x, f.x) > over[1]
+        swing_from = feet[f.side]  # the long step is the swing foot's travel over the obstacle
+        crosses = over is not None and min(swing_from.x, f.x) < over[0] and max(swing_from.x, f.x) > over[1]
         limits = PlannerParams(max_forward=P.climb_forward) if crosses else P
         assert within_limits(stance, f, limits), f
         assert not soles_overlap([stance.x, stance.y, stance.yaw], [f.x, f.y, f.yaw], P.foot_length,

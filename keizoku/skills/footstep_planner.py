@@ -472,12 +472,23 @@ class _Terrain:
         return out
 
     def goal_distance(self, x: float, y: float) -> float:
-        """Walking distance to the goal from (x, y) on the coarse grid; inf if cut off."""
-        c = int(math.floor((x - self.origin[0]) / self.dist_res))
-        r = int(math.floor((y - self.origin[1]) / self.dist_res))
-        if not (0 <= r < self.dist.shape[0] and 0 <= c < self.dist.shape[1]):
+        """Walking distance to the goal from (x, y) on the coarse grid, bilinear between cell
+        centres (a per-cell constant would make a long step and a short one look alike to the
+        search); inf if cut off."""
+        fx = (x - self.origin[0]) / self.dist_res - 0.5
+        fy = (y - self.origin[1]) / self.dist_res - 0.5
+        c, r = int(math.floor(fx)), int(math.floor(fy))
+        D = self.dist
+        if not (0 <= r < D.shape[0] - 1 and 0 <= c < D.shape[1] - 1):
+            rr, cc = int(round(fy)), int(round(fx))
+            if 0 <= rr < D.shape[0] and 0 <= cc < D.shape[1]:
+                return float(D[rr, cc])
             return math.inf
-        return float(self.dist[r, c])
+        q = D[r:r + 2, c:c + 2]
+        if not np.isfinite(q).all():
+            return float(D[int(round(fy)), int(round(fx))]) if np.isfinite(q).any() else math.inf
+        ax, ay = fx - c, fy - r
+        return float((q[0, 0] * (1 - ax) + q[0, 1] * ax) * (1 - ay) + (q[1, 0] * (1 - ax) + q[1, 1] * ax) * ay)
 
     def path_max(self, a: np.ndarray, b: np.ndarray, n: int = 6) -> np.ndarray:
         """Highest terrain along the segments a -> b ((k, 2) each) of the sole's centre line
@@ -661,7 +672,7 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
             dg = terrain.goal_distance(x, y)
             if not math.isfinite(dg):
                 dg = 100.0 + d  # cut off on the coarse grid: not pruned (the grid is coarse), last
-            detour = dg > d + 0.2
+            detour = dg > 1.1 * d + 0.2  # an 8-connected grid overestimates by up to 8 %
             d = max(d, dg - terrain.dist_res)
         else:
             detour = False
