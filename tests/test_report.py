@@ -11,15 +11,15 @@ from keizoku.benchmarks.report import build_report, write_report
 def test_report_shows_measured_batches_and_marks_missing_ones(tmp_path):
     stand = evaluate("stand", seeds=1, options={"seconds": 0.5}, workers=1, results=tmp_path / "s.jsonl")
     thesis = {"time": "now", "quick": True, "experiments": {
-        "thermal_limit": {"title": "t", "thesis": "x", "batches": {"squeeze hold": stand}},
         "stop_time": {"title": "t", "thesis": "x", "batches": {
+            "stand": stand,
             "door_valve during": {"error": "experiment 'mission' cannot be loaded: no door_valve"},
             "door_valve stop": {"trials": 2, "successes": 0, "stop_time_s_mean": 3.0, "per_trial": [
                 {"seed": 0, "success": False, "reason": "skill open_door is not installed"},
                 {"seed": 1, "success": False, "reason": "skill open_door is not installed"}]}}},
     }}
     page, md = build_report(thesis, None)
-    assert "pelvis_tilt_deg" in md  # the measured batch's figures are in its table
+    assert "| stand | 1/1 |" in md  # the measured batch is in the table
     assert "door_valve during: **not measured** (experiment 'mission' cannot be loaded" in md
     assert "door_valve stop: **not measured** (skill open_door is not installed)" in md
     assert "## 1. Localization" in md and "**Not run.**" in md  # never run: said so, not faked

@@ -97,7 +97,54 @@ def _table_flat(entry: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
-TABLES = {"localization": _table_localization, "valve_stance": _table_missions, "stop_time": _table_missions}
+def _table_thermal_limit(entry: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    head = ["seed", "run", "hottest joint", "peak torque N m", "held torque N m", "peak winding C", "T_max C",
+            "peak estimate C", "fell", "box held"]
+    rows = []
+    for b in entry["batches"].values():
+        for t in b.get("per_trial", []):
+            for run in ("with_limiter", "without_limiter"):
+                r = t.get(run)
+                if isinstance(r, dict):
+                    rows.append([str(t["seed"]), run.replace("_", " "), str(r.get("hottest_joint")),
+                                 _f(r.get("peak_torque_nm")), _f(r.get("held_torque_nm")),
+                                 _f(r.get("peak_winding_c")), _f(r.get("T_max_c")), _f(r.get("peak_estimate_c")),
+                                 str(r.get("fell")), str(r.get("box_held"))])
+    return head, rows
+
+
+def _table_thermal_estimate(entry: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    head = ["seed", "model", "max abs error C (housing)", "worst joint", "thesis model max abs error C",
+            "winding max abs error C", "peak housing C", "trips"]
+    rows = []
+    for b in entry["batches"].values():
+        for t in b.get("per_trial", []):
+            rows.append([str(t["seed"]), str(t.get("model", "")), _f(t.get("max_abs_error_c")),
+                         str(t.get("worst_joint")), _f(t.get("thesis_model_max_abs_error_c")),
+                         _f(t.get("max_abs_error_winding_c")), _f(t.get("peak_housing_c")), _f(t.get("tripped"))])
+    return head, rows
+
+
+def _table_recognition(entry: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    head = ["seed", "pose", "detections", "mu x m", "mu y m", "mu z m", "sigma x m", "sigma y m", "sigma z m",
+            "sigma pitch rad", "sigma yaw rad"]
+    rows = []
+    for b in entry["batches"].values():
+        for t in b.get("per_trial", []):
+            for pose in ("fused", "gait"):
+                r = t.get(pose)
+                if not isinstance(r, dict):
+                    continue
+                mu, sd = r.get("mean", {}), r.get("std", {})
+                rows.append([str(t["seed"]), pose, str(r.get("walking_detections")), _f(mu.get("x")), _f(mu.get("y")),
+                             _f(mu.get("z")), _f(sd.get("x")), _f(sd.get("y")), _f(sd.get("z")), _f(sd.get("pitch")),
+                             _f(sd.get("yaw"))])
+    return head, rows
+
+
+TABLES = {"localization": _table_localization, "valve_stance": _table_missions, "stop_time": _table_missions,
+          "thermal_limit": _table_thermal_limit, "thermal_estimate": _table_thermal_estimate,
+          "recognition": _table_recognition}
 
 
 # --------------------------------------------------------------------------------------------
