@@ -101,7 +101,9 @@ class Trial:
         self.sim = sim = _scene(scene, seed)
         self.table_h = sim.scene.params["table_height"]
         self.recogniser = GroundTruthBox(sim, seed, bias=bias, biased=biased)
-        self.path_m = 0.0
+        self.path_m = 0.0  # true base path length while walking with the box (sway included)
+        self.carry_start = None  # true base xy when the carry walk began
+        self.farthest_m = 0.0  # farthest true base distance from there
         self.held_while_walking = True
         self.carried_seen = False
         self.box_low_z = math.inf  # lowest true box centre while walking with it
@@ -164,6 +166,10 @@ class Trial:
             self.held_while_walking &= self.sim.read().hand_state == {"left": "holding", "right": "holding"}
             self.carried_seen |= isinstance(runner.world.value("carried_object"), CarriedObject)
             self.box_low_z = min(self.box_low_z, float(self.box()[0][2]))
+        if walking:
+            if self.carry_start is None:
+                self.carry_start = xy
+            self.farthest_m = max(self.farthest_m, float(np.linalg.norm(xy - self.carry_start)))
         self._last_xy = xy if walking else None
 
     def run(self):
@@ -193,7 +199,10 @@ def test_pick_up_carry_2m_and_place(scene):
     assert pick.carried_weight_n > 0.8 * BOX_WEIGHT_N  # the wrists carried the box after the lift
     # Held through 2 m of walking: both welds engaged, the box well above the table top.
     assert t.carried_seen and t.held_while_walking
-    assert t.path_m >= 1.9, f"walked only {t.path_m:.2f} m holding the box"
+    # 1 m back and 1 m forward again (ground truth): out at least 0.95 m, then back within 0.1 m.
+    assert t.farthest_m >= 0.95, f"walked only {t.farthest_m:.2f} m away holding the box"
+    assert np.linalg.norm(t.sim.ground_truth().base_position[:2] - t.carry_start) < 0.35  # after place's step back
+    assert t.path_m >= 1.9
     assert t.box_low_z > t.table_h + BOX_SIZE[2] / 2 + 0.1
     # Resting on the table top, upright, still, near the requested point; hands open, nothing carried.
     p, R = t.box()
@@ -209,14 +218,16 @@ def test_pick_up_carry_2m_and_place(scene):
 @pytest.mark.slow
 def test_missed_grasp_is_retried_once_then_fails_with_the_reason():
     """The recogniser places the box 4 cm off along its depth (the fingers' direction): the palms
-    squeeze the box but close 4 cm from the grasp frames, so the hands report "closed", not
-    "holding". The skill retries once from a fresh (equally wrong) recognition, then fails."""
+    close 4 cm from the grasp frames, so the hands report "closed", not "holding" (or a palm
+    misses the face). The skill retries once from a fresh (equally wrong) recognition, then fails.
+    (With the bias lifted after the first miss, the retry succeeds: an experiment, not a test.)"""
     t = Trial("table", 1, bias=(0.0, 0.04, 0.0), biased=10**6, carry=False).run()
     s = t.summary
     assert not s.success
     pick = t.node("pick_up")
     assert pick.attempts == 2 and len(pick.misses) == 2
-    assert "missed grasp after 2 attempts" in pick.reason and "closed on nothing" in pick.reason
+    assert "missed grasp after 2 attempts" in pick.reason
+    assert all("closed on nothing" in m or "no palm contact" in m for m in pick.misses), pick.misses
     assert "pick_up" in s.failure_reason
     assert not t.sim.fell()
     p, R = t.box()  # still on the table, upright

@@ -39,7 +39,7 @@ weight, opens the hands, retracts, steps back and stands upright.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -47,9 +47,18 @@ import numpy as np
 
 from keizoku.control.footsteps import footsteps_towards
 from keizoku.skills.base import (
-    Category, Parameter, Skill, SkillBehaviour, Status, controller_ready, planar_matrix, planar_pose, upright,
-    wrap_angle)
-from keizoku.skills.walk import STEP_TIME_S, stance_of
+    Category,
+    Parameter,
+    Skill,
+    SkillBehaviour,
+    Status,
+    controller_ready,
+    planar_matrix,
+    planar_pose,
+    upright,
+    wrap_angle,
+)
+from keizoku.skills.walk import stance_of
 from keizoku.world_model.types import CarriedObject
 
 ##############################################################################
@@ -239,6 +248,7 @@ class _CarryBehaviour(SkillBehaviour):
     """A phase machine on the 10 Hz tree tick: each phase sets goals once, then waits for them."""
 
     SIDES = ("left", "right")
+    history: Sequence[tuple[float, str]] = ()  # (time, phase) entered, this run (a list once run)
 
     def initialise(self) -> None:
         super().initialise()
@@ -387,6 +397,10 @@ class _CarryBehaviour(SkillBehaviour):
 
 class PickUpBehaviour(_CarryBehaviour):
     """Lean, walk in, pre-grasp, squeeze (Eq. 5.3 impedance), grasp, lift, verify, raise, step back."""
+
+    attempts = 0  # grasp attempts this run
+    misses: Sequence[str] = ()  # why each missed (a list once run)
+    carried_weight_n: float | None = None  # wrist load after the lift [N]
 
     def initialise(self) -> None:
         super().initialise()
