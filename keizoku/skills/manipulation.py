@@ -209,6 +209,10 @@ class GraspParams:
         tug_time: seconds of the pull (and as long again holding it).
         min_tug_force: force [N] toward the object the wrist must feel during the tug: a held
             object holds the hand back (about the impedance stiffness times ``tug``), free air not.
+        contact_force: a push along the normal above this [N] at the end of the approach means
+            the palm is on the surface: the grasp frame is moved to where the measured palm is
+            along the normal (at most ``standoff``), so what follows does not keep pressing
+            into the object by the model's depth error (a robot pushing a wall slides its feet).
         impedance: hand impedance (Eq. 5.3) on from the approach on, so contact does not fight the
             model error; left on after the grasp (the caller turns it off after releasing).
     """
@@ -223,16 +227,19 @@ class GraspParams:
     tug: float = 0.01
     tug_time: float = 0.4
     min_tug_force: float = 15.0
+    contact_force: float = 5.0
     impedance: bool = True
 
 
 @dataclass
 class GraspOutcome:
-    """What :class:`ReachGrasp` found: the hand's report, the tug force and the palm's contact force."""
+    """What :class:`ReachGrasp` found: the hand's report, the tug force, the palm's contact force and
+    the depth correction [m] (how far along the palm normal the surface was felt past the model's)."""
 
     hand_state: str = "open"
     tug_force: float = 0.0
     contact_force: float = 0.0
+    depth_correction: float = 0.0
     reason: str = ""
 
 
@@ -304,6 +311,12 @@ class ReachGrasp:
             if c.hand_done(side) and dt >= p.approach_time + p.settle_time:
                 # Contact pushes the palm back (toward the robot): negative along the normal.
                 self.outcome.contact_force = -self._normal_force()
+                if self.outcome.contact_force > p.contact_force:
+                    p_palm = c.measured_palm_pose(side)[:3, 3]
+                    e = float((p_palm - self.T_grasp[:3, 3]) @ self.T_grasp[:3, 2])
+                    e = max(-p.standoff, min(p.standoff, e))
+                    self.T_grasp[:3, 3] += e * self.T_grasp[:3, 2]
+                    self.outcome.depth_correction = e
                 c.grasp(side)
                 self._enter("close", now)
         elif self.phase == "close":

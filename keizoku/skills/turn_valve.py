@@ -22,6 +22,13 @@ What the skill knows and where from
   ``ControllerHandle.measured_palm_pose``) swept about the wheel axis while the hand reported
   ``holding`` and the wrist F/T felt the rim resist (its moment about the axis against the
   motion). Nothing from the simulator.
+* What the hand learns corrects the recognised model: the rim's face felt at the end of the
+  approach sets the wheel's depth (``ReachGrasp``'s contact depth), and a circle fitted to the held
+  palm's arc sets the axis's position in the wheel plane (``manipulation.fit_circle``). The first
+  stroke starts with a 30 deg probe so the rest of it already turns about the fitted axis (an arc
+  about a centre 2 cm off drags the rim sideways through the impedance hard enough to slide the
+  feet). The target is re-read before every regrasp with these corrections kept, so a
+  recognition made relative to the robot follows it if its feet did slide.
 
 Sequence: check the stance (a small corrective walk if it is off), crouch (the low wheels of the
 scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range), reach the pre-grasp
@@ -91,9 +98,10 @@ TURN_MARGIN = math.radians(5.0)  # aim this far past the requested angle (the co
 FINAL_OVERRUN = math.radians(20.0)  # the last stroke may run this far past the range's end
 MIN_RESIST_MOMENT = 0.5  # N m against the motion: the rim was carried (the model's friction is ~3)
 MIN_FOLLOW = 0.3  # the wheel turned at least this share of the commanded stroke
-FIT_MAX_RMS = 0.003  # m: a rim-circle fit of the held palm this good refines the wheel centre ...
+FIT_MAX_RMS = 0.001  # m: a rim-circle fit of the held palm this good refines the wheel centre ...
 FIT_MAX_SHIFT = 0.03  # m: ... if it moves the centre less than this from the recognition
-FIT_MIN_SAMPLES = 8
+FIT_MIN_SAMPLES = 5
+PROBE_STROKE = math.radians(30.0)  # the first stroke's first part, before the axis is fitted
 CROUCH_S = 2.2  # s for the "crouch" posture (CoM down 0.18 m at 0.1 m/s)
 STAND_S = 2.0
 RELEASE_S = 0.25
@@ -203,6 +211,8 @@ class TurnValveBehaviour(SkillBehaviour):
         self.centre_fits: list[dict] = []
         self.grasps: list[dict] = []
         self._halting: str | None = None
+        self._probe = False
+        self._T_stroke: np.ndarray | None = None
 
     # --- helpers ---------------------------------------------------------------------------------
     @property
@@ -343,9 +353,14 @@ class TurnValveBehaviour(SkillBehaviour):
             return status
         o = self._grasp.outcome
         self.grasps.append({"alpha_deg": math.degrees(self._alpha), "hand": o.hand_state, "tug_n": o.tug_force,
-                            "contact_n": o.contact_force, "ok": status is Status.SUCCESS})
+                            "contact_n": o.contact_force, "depth_mm": 1000 * o.depth_correction,
+                            "ok": status is Status.SUCCESS})
         if status is Status.SUCCESS:
             self.retries = 0
+            if o.depth_correction:  # the palm felt the rim's face there: the wheel is that deep
+                self._T_valve = self._T_valve.copy()
+                self._T_valve[:3, 3] += o.depth_correction * self._T_valve[:3, 0]
+                self._remember_correction()
             return self._begin_stroke()
         self.misses.append(self._grasp.reason)
         self.log.info("%s: %s", self.name, self._grasp.reason)
@@ -365,7 +380,7 @@ class TurnValveBehaviour(SkillBehaviour):
         self._new_grasp(fresh_reach=True)
         return Status.RUNNING
 
-    def _begin_stroke(self) -> Status:
+    def _begin_stroke(self, T_start: np.ndarray | None = None) -> Status:
         remaining = self.goal + TURN_MARGIN - self.turned
         lo, hi = STROKE_RANGE[self.side]
         room = (hi - self._alpha) if self.sign > 0 else (self._alpha - lo)
@@ -374,10 +389,18 @@ class TurnValveBehaviour(SkillBehaviour):
         if remaining <= room + FINAL_OVERRUN:
             room = remaining
         stroke = max(math.radians(10.0), min(room, remaining) + self._lag)
+        # Until the hand's own arc has located the axis, a short probe stroke first: an arc about a
+        # centre recognised a centimetre or two off drags the held rim sideways through the
+        # impedance (tens of newtons over 120 deg: enough to slide the feet); 30 deg is enough to fit.
+        self._probe = not any(f["used"] for f in self.centre_fits) and stroke > 1.5 * PROBE_STROKE
+        if self._probe:
+            stroke = PROBE_STROKE
         self._stroke_cmd = self.sign * stroke
-        T_start = self._grasp.T_grasp
+        T_start = self._grasp.T_grasp if T_start is None else T_start
+        self._T_stroke = T_start
         path = arc_path(T_start, self._centre, self._axis, self._stroke_cmd)
-        self.controller.move_hand_path(self.side, path, [abs(self._stroke_cmd) / STROKE_RATE / len(path)] * len(path))
+        rate = STROKE_RATE / 2 if self._probe else STROKE_RATE  # the probe slower: more samples to fit
+        self.controller.move_hand_path(self.side, path, [abs(self._stroke_cmd) / rate / len(path)] * len(path))
         self._tracker = AngleTracker()
         self._a0 = self._measured_angle()
         self._last_held = self._a0
@@ -405,6 +428,13 @@ class TurnValveBehaviour(SkillBehaviour):
         refined = self._refine_centre()
         if refined is not None:
             achieved = refined
+        elif self.centre_fits and self.centre_fits[-1]["rms_mm"] > 1000 * FIT_MAX_RMS:
+            # The held palm's path was no circle: the body gave way under the push (a foot slid or
+            # rocked), so neither the measured nor the commanded sweep says what the rim did.
+            c.release(self.side)
+            return self._abandon(f"the hand's arc about the wheel was not a circle "
+                                 f"(rms {self.centre_fits[-1]['rms_mm']:.1f} mm): the body gave way under the "
+                                 "push and the turn count cannot be trusted")
         resist = float(np.median(self._moments)) if self._moments else 0.0
         # What the rim turned while the hand held it counts, even if it slipped off later.
         carried = resist >= MIN_RESIST_MOMENT
@@ -419,6 +449,12 @@ class TurnValveBehaviour(SkillBehaviour):
             self.wheel_angle += achieved
             if not self._slipped:
                 self._lag = max(0.0, abs(self._stroke_cmd) - abs(achieved))
+        if self._probe and carried and not self._slipped and c.hand_state(self.side) == "holding":
+            # Go on in the same grasp from where the palm really is, about the refined centre.
+            T_palm = c.measured_palm_pose(self.side)
+            self._alpha = angle_about_axis(T_palm[:3, 3], self._centre, self._axis, self._T_valve[:3, 2])
+            self._lag = LAG_GUESS
+            return self._begin_stroke(T_palm)
         c.release(self.side)
         self._enter("release")
         if self._slipped:
@@ -451,11 +487,16 @@ class TurnValveBehaviour(SkillBehaviour):
         new = centre + ((self._centre - centre) @ x) * x  # in the wheel plane; depth as recognised
         self._T_valve = self._T_valve.copy()
         self._T_valve[:3, 3] = new
-        if self._T_recognised is not None:
-            self._fit_offset = new - self._T_recognised[:3, 3]
+        self._remember_correction()
         tracker = AngleTracker()
         angles = [tracker.update(angle_about_axis(p, new, self._axis, self._T_valve[:3, 2])) for p in self._samples]
         return angles[-1] - angles[0]
+
+    def _remember_correction(self) -> None:
+        """What the hand has learnt of the wheel (its depth from contact, its centre from the arc),
+        as an offset from the recognition it corrects: later recognitions of the same wheel keep it."""
+        if self._T_recognised is not None:
+            self._fit_offset = self._T_valve[:3, 3] - self._T_recognised[:3, 3]
 
     def _abandon_or_retry(self, why: str) -> Status:
         self.misses.append(why)
@@ -468,7 +509,7 @@ class TurnValveBehaviour(SkillBehaviour):
     def _stage_release(self) -> Status:
         if self._since() < RELEASE_S:
             return Status.RUNNING
-        T_end = rotate_about_axis(self._grasp.T_grasp, self._centre, self._axis, self._stroke_cmd)
+        T_end = rotate_about_axis(self._T_stroke, self._centre, self._axis, self._stroke_cmd)
         self._T_end = T_end
         self.controller.move_hand(self.side, standoff(T_end, self._grasp.p.standoff), RETRACT_S)
         self._enter("retract")
@@ -481,10 +522,11 @@ class TurnValveBehaviour(SkillBehaviour):
             self.controller.move_hand(self.side, standoff(self._T_end, FINAL_STANDOFF), RETRACT_S)
             self._enter("finish")
             return Status.RUNNING
-        if self.retries:  # the last stroke slipped: re-read the target before the regrasp
-            why = self._locate()
-            if why:
-                return self._abandon(why)
+        # Re-read the target before the regrasp, the hand's corrections kept: a recognition made
+        # relative to the robot follows it if its feet slid under the hand's push.
+        why = self._locate()
+        if why:
+            return self._abandon(why)
         # Return along the arc at the stand-off to the next stroke's grip mark.
         nxt = self._start_alpha()
         delta = nxt - (self._alpha + self._stroke_cmd)
