@@ -359,10 +359,16 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, lo: np.ndar
     carried = np.zeros(c, dtype=bool)
     if c == 0:
         return inside, carried
-    L, H = lo[sc], hi[sc]  # (c, k, 3) bounds of each candidate's own scan's shapes
-    x, y, z = p[:, 0, None], p[:, 1, None], p[:, 2, None]
-    pair = ((x >= L[..., 0]) & (x <= H[..., 0]) & (y >= L[..., 1]) & (y <= H[..., 1])
-            & (z >= L[..., 2]) & (z <= H[..., 2]))
+    # (c, 3, k) bounds of each candidate's own scan's shapes: axis-major, so each comparison runs
+    # over contiguous (c, k) planes (a third faster than slicing (c, k, 3)).
+    L = np.ascontiguousarray(lo.transpose(0, 2, 1))[sc]
+    H = np.ascontiguousarray(hi.transpose(0, 2, 1))[sc]
+    pair = p[:, 0, None] >= L[:, 0]
+    pair &= p[:, 0, None] <= H[:, 0]
+    pair &= p[:, 1, None] >= L[:, 1]
+    pair &= p[:, 1, None] <= H[:, 1]
+    pair &= p[:, 2, None] >= L[:, 2]
+    pair &= p[:, 2, None] <= H[:, 2]
     pc, pk = np.nonzero(pair)
     if pc.size == 0:
         return inside, carried
@@ -512,8 +518,13 @@ class RobotKinematics:
         pin.forwardKinematics(self.model, self.data, self._q)
         return pin.updateFramePlacement(self.model, self.data, fid).homogeneous
 
-    def joint_poses(self, q_batch: np.ndarray) -> np.ndarray:
-        """(S, J, 4, 4) base <- joint for S postures (S, n) in ``joint_names`` order (batched)."""
+    def joint_poses(self, q_batch: np.ndarray, T_base: np.ndarray | None = None) -> np.ndarray:
+        """(S, J, 4, 4) base <- joint for S postures (S, n) in ``joint_names`` order (batched).
+
+        With ``T_base`` ((S, 4, 4) poses of ``base_link`` in some frame) the poses come in that
+        frame instead (frame <- joint): the root carries it down the tree, which saves a separate
+        (S, J) product.
+        """
         q_batch = np.atleast_2d(np.asarray(q_batch, dtype=float))
         S, J = q_batch.shape[0], len(self._P)
         q = q_batch[:, self._col[self._movable]]  # (S, J-2)
@@ -523,8 +534,10 @@ class RobotKinematics:
         local[:, :, :3, :3] += s * self._A[self._movable] + c * self._B[self._movable]
         T = np.empty((S, J, 4, 4))
         T[:, :2] = np.eye(4)
+        if T_base is not None:
+            T[:, :2] = np.asarray(T_base, dtype=float)[:, None]
         T[:, 2:] = local
-        for lv in self._levels:  # children after parents; the root (id 1) is the identity
+        for lv in self._levels:  # children after parents; the root (id 1) is base_link (or T_base)
             T[:, lv] = np.matmul(T[:, self._parents[lv]], local[:, lv - 2])
         return T
 
@@ -697,7 +710,7 @@ def place_batch(scans: Sequence[LidarScan], q_batch: np.ndarray, T_odom_base: np
         above_base: drop returns higher than this above each scan's base (``MapParams.map_above_base``).
     """
     T_ob = np.asarray(T_odom_base, dtype=float)
-    jT = np.matmul(T_ob[:, None], model.joint_poses(q_batch))  # odom <- joint, every scan's posture
+    jT = model.joint_poses(q_batch, T_ob)  # odom <- joint, every scan's posture
     T_ol = model.frames_from(jT, "head_lidar")
     shapes = model.shapes_from(jT, margin, carried)  # in the odometry frame, like the returns
     ranges = np.stack([np.asarray(s.ranges, dtype=float) for s in scans])
