@@ -37,13 +37,16 @@ def test_eq_6_1_spreads_the_error_over_the_remaining_steps_and_repairs_laterally
     assert [f.x - p.x for f, p in zip(out, plan)] == pytest.approx([0.01, 0.02, 0.03, 0.04])
     # A lateral error that would put the first right foot onto the left support foot is repaired
     # along the foot's own y axis until the soles clear.
-    in_place = [Footstep("right", 0.0, -0.1, 0.0), Footstep("left", 0.0, 0.1, 0.0)]
-    out, _ = correct_footsteps(in_place, support, np.zeros(3), np.array([0.0, 0.2, 0.0]))
+    in_place = [Footstep("right", 0.0, -0.03, 0.0), Footstep("left", 0.0, 0.17, 0.0)]
+    out, _ = correct_footsteps(in_place, support, np.zeros(3), np.array([0.0, 0.02, 0.0]))
     p = PlannerParams()
-    assert out[0].y < 0.0 + 1e-9  # half the error (0.1 m) would have put it at y = 0.0, on the support
     assert not soles_overlap([support.x, support.y, 0.0], [out[0].x, out[0].y, out[0].yaw], p.foot_length,
                              p.foot_width, p.foot_gap)[0]
+    # Half the error would have put it at y = -0.02, 2 cm into the gap: moved out to the gap's edge.
     assert out[0].y == pytest.approx(support.y - p.foot_width - p.foot_gap, abs=0.011) and out[0].x == 0.0
+    # Large errors are taken up a few cm per footstep (the swing is not re-planned, ch. 6 §2.3).
+    out, carried = correct_footsteps(plan, support, np.zeros(3), np.array([0.4, 0.0, 0.0]))
+    assert [c[0] for c in carried] == pytest.approx([0.03, 0.06, 0.09, 0.12])
 
 
 def test_walks_up_onto_the_step_planned_on_its_own_lidar_map():

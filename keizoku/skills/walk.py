@@ -52,6 +52,7 @@ from keizoku.skills.base import (
     planar_pose, upright, wrap_angle)
 from keizoku.skills.footstep_planner import (
     FootstepPlan, PlannerParams, body_box_check, evaluate_footholds, plan_footsteps, soles_overlap)
+from keizoku.world_model.mapping import CollisionMap
 
 _GAIT = GaitParams()
 STEP_TIME_S = _GAIT.single_support_duration * (1 + _GAIT.double_support_ratio)  # 0.91 s
@@ -59,6 +60,7 @@ FEET_SPACING = _GAIT.feet_spacing
 LEG_LIMIT_C = 95.0  # refuse to start walking with a leg joint this hot (T_max is 100 C)
 CORRECTION_DEADBAND = (0.005, math.radians(0.3))  # m, rad: smaller errors are left alone
 LATERAL_REPAIR_STEP, LATERAL_REPAIR_MAX = 0.01, 0.10  # m
+MAX_STEP_CORRECTION = (0.03, math.radians(2.0))  # m, rad added per footstep by Eq. 6.1
 
 
 # Stances the robot has stood on, per world model, in the map's (odometry-origin) frame: the ground
@@ -101,7 +103,8 @@ def correct_footsteps(footsteps: list[Footstep], support: Footstep, applied: np.
     The footsteps are the plan's, uncorrected (gait frame). ``applied`` is the correction (x, y,
     yaw of a planar transform, gait frame) the support foot (the foot landing now) carries,
     ``target`` the full correction localization asks for now; with n footsteps, step i gets
-    ``applied + (i / n) (target - applied)``: the last one gets the whole error. A corrected foot
+    ``applied + (i / n) (target - applied)``: the last one gets the whole error (capped so no
+    footstep moves more than ``MAX_STEP_CORRECTION`` against the previous one). A corrected foot
     that would touch its support foot (the previous corrected one) is moved along its own y axis,
     away from it, in 1 cm steps up to 10 cm (ch. 6 §2.3's collision repair).
 
@@ -112,6 +115,14 @@ def correct_footsteps(footsteps: list[Footstep], support: Footstep, applied: np.
     out: list[Footstep] = []
     carried: list[np.ndarray] = []
     prev = support
+    # Each correction is small (ch. 6 §2.3 assumes so: the swing trajectory is not re-planned):
+    # at most MAX_STEP_CORRECTION per step; what is left is taken up at the next landings.
+    err = np.asarray(target, dtype=float) - applied
+    err[2] = wrap_angle(err[2])
+    if n:
+        scale = min(1.0, MAX_STEP_CORRECTION[0] * n / max(math.hypot(err[0], err[1]), 1e-12),
+                    MAX_STEP_CORRECTION[1] * n / max(abs(err[2]), 1e-12))
+        target = applied + scale * err
     for i, f in enumerate(footsteps, start=1):
         c = applied + (i / n) * (target - applied)
         c[2] = applied[2] + (i / n) * wrap_angle(target[2] - applied[2])
@@ -207,9 +218,9 @@ class WalkBehaviour(SkillBehaviour):
             lo_xy = np.minimum([lo.x, lo.y], goal_o[:2]) - pad
             hi_xy = np.maximum([lo.x, lo.y], goal_o[:2]) + pad
             z0 = min(left.z, right.z)
-            cmap = amap.collision_map(resolution=0.05, bounds=((lo_xy[0], lo_xy[1], z0 - 1.0),
-                                                               (hi_xy[0], hi_xy[1], z0 + 3.0)))
             size = (self.params["body_depth"], self.params["body_width"], self.params["body_height"])
+            cmap = self._collision_map(amap, lo, ro, (lo_xy[0], lo_xy[1], z0 - 1.0), (hi_xy[0], hi_xy[1], z0 + 3.0),
+                                       size)
             collides = body_box_check(cmap, size, self.params["body_forward"], self.params["foot_band"])
         plan = plan_footsteps(lo, ro, goal_o, height, origin, res, planes, collides, self.planner_params(),
                               first=first, stood=tuple(stood_on(self.context.world)))
@@ -221,6 +232,32 @@ class WalkBehaviour(SkillBehaviour):
         self.log.debug("%s: plan %s in %.3f s (%d expansions, %s)", self.name, "ok" if plan.ok else "failed",
                        plan.seconds, plan.expanded, "map" if hm is not None else "no map")
         return plan
+
+    def _collision_map(self, amap, lo: Footstep, ro: Footstep, low, high, size) -> CollisionMap:
+        """The map's occupied cells in the planning region as a python-fcl octree, without the
+        points inside the robot's body box (inflated 5 cm) where it stands now and where it stood
+        before (``stood_on``): nothing else was there, so they are its own returns that the self
+        filter missed (a swinging leg between the poses its scan was placed with); left in, the
+        first step, or a walk back to the start, would collide with the robot's own ghost.
+        """
+        pts = np.asarray(amap.points(), dtype=float)
+        counts = np.asarray(amap.counts())
+        keep = np.all((pts >= low) & (pts <= high), axis=1)
+        pts, counts = pts[keep], counts[keep]
+        own = np.zeros(len(pts), bool)
+        stances = [(lo, ro)] + [st for st in stood_on(self.context.world)
+                                if np.all((st[0].x, st[0].y) >= np.asarray(low[:2]) - 1.0)
+                                and np.all((st[0].x, st[0].y) <= np.asarray(high[:2]) + 1.0)]
+        for a, b in stances:
+            x, y, yaw = stance_of(a, b)
+            c, s = math.cos(yaw), math.sin(yaw)
+            d = pts[:, :2] - (x, y)
+            u = c * d[:, 0] + s * d[:, 1] - self.params["body_forward"]
+            v = -s * d[:, 0] + c * d[:, 1]
+            z0 = min(a.z, b.z)
+            own |= ((np.abs(u) <= size[0] / 2 + 0.05) & (np.abs(v) <= size[1] / 2 + 0.05)
+                    & (pts[:, 2] >= z0 + 0.05) & (pts[:, 2] <= z0 + size[2] + 0.05))
+        return CollisionMap(pts[~own], counts[~own], resolution=0.05)
 
     def _adopt(self, steps: list[Footstep], goal_map, goal_gait) -> None:
         self._planned = list(steps)
