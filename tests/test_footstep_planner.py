@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from keizoku.control.footsteps import Footstep, validate_sequence
+from keizoku.control.footsteps import Footstep, validate_sequence, wrap_angle
 from keizoku.skills.footstep_planner import (
     PlannerParams, body_box_check, plan_footsteps, plane_labels, soles_overlap, within_limits)
 from keizoku.world_model.mapping import CollisionMap
@@ -214,3 +214,29 @@ def test_first_side_and_bad_input():
         plan_footsteps(LEFT, RIGHT, (1.0, 0.0, 0.0), first="up")
     with pytest.raises(ValueError, match="origin"):
         plan_footsteps(LEFT, RIGHT, (1.0, 0.0, 0.0), terrain([]))
+
+
+def test_partial_plan_walks_toward_a_goal_beyond_the_known_map():
+    """Receding horizon: a goal on unknown ground (and one outside the window) gets a plan to
+    known ground toward it, inside the known area; with no progress possible, the reason."""
+    unknown = terrain([])
+    unknown[:, 200:] = np.nan  # never seen beyond x = 3 m
+    for goal in ((4.0, 0.5, 0.0), (12.0, 0.0, 0.0)):  # unknown cells; beyond the window (x < 9 m)
+        plan = plan_footsteps(LEFT, RIGHT, goal, unknown, ORIGIN, RES, partial=True)
+        assert plan.ok and plan.partial, plan.reason
+        assert "unknown (unmapped) terrain" in plan.partial_reason
+        assert_walkable(plan.footsteps)
+        sx, sy, syaw = plan.subgoal
+        assert math.hypot(*(np.array(stance_xy(plan.footsteps)[:2]) - (sx, sy))) < 0.02
+        # A few tens of cm inside the known area, well on the way (it starts 4 m from the goal).
+        assert 3.0 - 0.6 <= sx <= 3.0 - P.frontier_margin
+        assert math.hypot(goal[0] - sx, goal[1] - sy) < math.hypot(goal[0], goal[1]) - 2.0
+        assert abs(wrap_angle(syaw - math.atan2(goal[1] - sy, goal[0] - sx))) < 1e-6  # facing the goal
+    # Known ground ends just ahead of the feet: no progress, so the unknown-terrain failure stands.
+    blind = terrain([])
+    blind[:, 70:] = np.nan  # nothing seen beyond x = 0.4 m
+    stuck = plan_footsteps(LEFT, RIGHT, (4.0, 0.0, 0.0), blind, ORIGIN, RES, partial=True)
+    assert not stuck.ok and "unknown (unmapped) terrain" in stuck.reason and "nearer the goal" in stuck.reason
+    # A goal on known ground is planned to exactly, partial or not.
+    exact = plan_footsteps(LEFT, RIGHT, (2.0, 0.0, 0.0), unknown, ORIGIN, RES, partial=True)
+    assert exact.ok and not exact.partial and exact.subgoal is None

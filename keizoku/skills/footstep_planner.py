@@ -23,7 +23,11 @@ current soles and any remembered stance (the robot stands or stood there: that g
 though its own body hides about 0.3 m of floor round its feet from its head laser), and the
 case with no heightmap at all (``height=None``: no map exists, e.g. the ``flat`` scene without
 sensors), where every foothold is flat floor at the current feet's height and only the
-collision callable, if any, can refuse a step. Everything here is in one planar frame (the
+collision callable, if any, can refuse a step. Receding horizon (``partial=True``): a goal on
+unknown terrain or outside the heightmap's window, or one no plan reaches, is replaced by the
+reachable known place nearest it (on the coarse walking graph from the start, at least
+``frontier_margin`` inside the known area, facing the goal); the plan there is marked
+``partial``, the caller walks part of it and plans again as the map grows. Everything here is in one planar frame (the
 heightmap's); the caller converts to and from the gait frame.
 """
 
@@ -87,6 +91,10 @@ class PlannerParams:
             (Dijkstra around what the heightmap shows as impassable, grown by the clearance: a
             little less than the body's half width, so it keeps open the passages the body fits
             through and closes the ones it does not, where the search would otherwise flood) [m].
+        frontier_margin, frontier_progress, frontier_tries: receding-horizon planning (``partial``
+            plans): a subgoal lies at least ``frontier_margin`` inside the known area and at least
+            ``frontier_progress`` nearer the goal than the start; at most ``frontier_tries``
+            subgoals are planned to [m, m, -].
     """
 
     foot_length: float = 0.25
@@ -119,6 +127,9 @@ class PlannerParams:
     lattice_yaw: float = 2 * math.pi / 48
     heuristic_cell: float = 0.10
     heuristic_clearance: float = 0.38
+    frontier_margin: float = 0.30
+    frontier_progress: float = 0.30
+    frontier_tries: int = 3
 
 
 # (dx forward, extra lateral beyond the spacing, outward turn) of the swing foot in the stance
@@ -147,6 +158,11 @@ class FootstepPlan:
         seconds: process time of the search [s].
         start_z: terrain height under the current feet (NaN when unknown or no map) [m].
         cost: path cost.
+        partial: the plan goes to a subgoal on known ground toward the goal, not to the goal
+            (receding horizon: the goal, or the way to it, is on unknown terrain or outside the
+            map's window); walk some of it and plan again as the map grows.
+        subgoal: that subgoal stance (x, y, yaw), None for a plan to the goal.
+        partial_reason: why the goal itself could not be planned to ("" for a plan to the goal).
     """
 
     footsteps: list[Footstep]
@@ -156,6 +172,9 @@ class FootstepPlan:
     seconds: float = 0.0
     start_z: float = math.nan
     cost: float = 0.0
+    partial: bool = False
+    subgoal: tuple[float, float, float] | None = None
+    partial_reason: str = ""
 
 
 def actions(p: PlannerParams) -> np.ndarray:
@@ -408,13 +427,16 @@ class _Terrain:
         why = np.where(ok, 0, np.where(~known, 1, 2)).astype(np.int8)
         return ok, z, why
 
-    def distance_field(self, goal_xy: Sequence[float], cell: float, clearance: float) -> None:
-        """Shortest walking distance to the goal on a coarse grid (the A* heuristic's distance).
+    def coarse_graph(self, cell: float, clearance: float):
+        """The coarse walking graph (the heuristic's and the frontier's).
 
         Coarse cells (``cell`` m) are blocked when unknown or when their height range exceeds
         the step height (walls, posts, table edges: what the heightmap shows), grown by
-        ``clearance``; neighbours connect when their heights differ by at most a step. Dijkstra
-        (scipy) from the goal gives ``self.dist``.
+        ``clearance``; neighbours connect when their heights differ by at most a step.
+
+        Returns:
+            ``(G, free, known, cres)``: the csr adjacency (weights in m), (Hc, Wc) free and
+            known masks, and the coarse cell edge [m].
         """
         k = max(1, int(round(cell / self.res)))
         H, W = self.height.shape
@@ -453,6 +475,13 @@ class _Terrain:
             rows.append(idx[a][ok]); cols.append(idx[b][ok]); wts.append(np.full(int(ok.sum()), w))
         rows, cols, wts = np.concatenate(rows), np.concatenate(cols), np.concatenate(wts)
         G = coo_matrix((np.r_[wts, wts], (np.r_[rows, cols], np.r_[cols, rows])), shape=(Hc * Wc,) * 2).tocsr()
+        return G, free, n > 0, cres
+
+    def distance_field(self, goal_xy: Sequence[float], cell: float, clearance: float) -> None:
+        """Shortest walking distance to the goal on the coarse graph (the A* heuristic's
+        distance): Dijkstra (scipy) from the goal gives ``self.dist``."""
+        G, free, _, cres = self.coarse_graph(cell, clearance)
+        Hc, Wc = free.shape
         gc = int(math.floor((goal_xy[0] - self.origin[0]) / cres))
         gr = int(math.floor((goal_xy[1] - self.origin[1]) / cres))
         if not (0 <= gr < Hc and 0 <= gc < Wc):
@@ -460,6 +489,44 @@ class _Terrain:
         d = dijkstra(G, indices=gr * Wc + gc).reshape(Hc, Wc)
         self.dist = d
         self.dist_res = cres
+
+    def frontier_goals(self, start_xy: Sequence[float], goal_xy: Sequence[float], cell: float, clearance: float,
+                       margin: float, min_progress: float, count: int = 8) -> list[tuple[float, float]]:
+        """Receding-horizon subgoals: reachable known places nearest the goal.
+
+        The coarse cells reachable from the start on the walking graph that lie at least
+        ``margin`` inside the known area (a foothold there is seen, not guessed at the edge of
+        the laser's reach) and are at least ``min_progress`` nearer the goal (straight line)
+        than the start, best (nearest the goal) first, at most ``count``, spread out (one per
+        0.3 m). Empty when none.
+        """
+        G, free, known, cres = self.coarse_graph(cell, clearance)
+        Hc, Wc = free.shape
+        sc = int(math.floor((start_xy[0] - self.origin[0]) / cres))
+        sr = int(math.floor((start_xy[1] - self.origin[1]) / cres))
+        if not (0 <= sr < Hc and 0 <= sc < Wc):
+            return []
+        d = dijkstra(G, indices=sr * Wc + sc).reshape(Hc, Wc)
+        # Distance of each cell to the nearest unknown one (the window's border counts as unknown).
+        pad = np.pad(known.astype(np.uint8), 1, constant_values=0)
+        inside = cv2.distanceTransform(pad, cv2.DIST_L2, 5)[1:-1, 1:-1] * cres
+        cand = np.isfinite(d) & free & (inside >= margin + 0.5 * cres)
+        if not cand.any():
+            return []
+        rr, cc = np.nonzero(cand)
+        xs = self.origin[0] + (cc + 0.5) * cres
+        ys = self.origin[1] + (rr + 0.5) * cres
+        rem = np.hypot(goal_xy[0] - xs, goal_xy[1] - ys)
+        here = math.hypot(goal_xy[0] - start_xy[0], goal_xy[1] - start_xy[1])
+        good = rem <= here - min_progress
+        out: list[tuple[float, float]] = []
+        for i in np.argsort(rem[good], kind="stable"):
+            x, y = float(xs[good][i]), float(ys[good][i])
+            if all(math.hypot(x - a, y - b) >= 0.3 for a, b in out):
+                out.append((x, y))
+                if len(out) >= count:
+                    break
+        return out
 
     def _near(self, Hc: int, Wc: int, k: int) -> np.ndarray:
         """Coarse cells around the start and the goal stance, which the clearance must not cut off."""
@@ -543,7 +610,8 @@ def within_limits(stance: Footstep, swing: Footstep, p: PlannerParams) -> bool:
 def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], height: np.ndarray | None = None,
                    origin: Sequence[float] | None = None, resolution: float = 0.02, planes: Sequence = (),
                    collides: Collision | None = None, params: PlannerParams = PlannerParams(),
-                   first: str | None = None, stood: Sequence[tuple[Footstep, Footstep]] = ()) -> FootstepPlan:
+                   first: str | None = None, stood: Sequence[tuple[Footstep, Footstep]] = (),
+                   partial: bool = False) -> FootstepPlan:
     """Plan footsteps from the current feet to a stance goal on a heightmap.
 
     Args:
@@ -559,6 +627,11 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
         stood: earlier stances (pairs of soles, this frame) the robot stood on: like the current
             feet, the unknown ground around them is taken as the floor they stood on (the start
             stance, hidden from the laser by the robot's own body, is never seen otherwise).
+        partial: receding horizon: when the goal stance is on unknown terrain (or outside the
+            heightmap's window) or no plan reaches it (the way may cross unknown ground), plan to
+            the reachable known place nearest the goal instead (``_Terrain.frontier_goals``:
+            a few tens of cm inside the known area, facing the goal), marked ``partial``; fail
+            only when no such place brings the robot ``frontier_progress`` nearer the goal.
 
     Returns:
         A :class:`FootstepPlan`; ``ok`` False with a one-line ``reason`` when no plan exists.
@@ -622,12 +695,40 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
     if math.hypot(gx - mx, gy - my) <= p.goal_xy and abs(wrap_angle(gyaw - myaw)) <= p.goal_yaw:
         return done([], True)
 
+    def frontier(reason: str, expanded: int = 0) -> FootstepPlan:
+        """Receding horizon: a plan to known ground toward the goal, or the failure ``reason``."""
+        if not partial or terrain.height is None:
+            return done([], False, reason, expanded)
+        terrain.keep_free = [(mx, my)]  # the clearance must not cut the start off (as for the heuristic)
+        subs = terrain.frontier_goals((mx, my), (gx, gy), p.heuristic_cell, p.heuristic_clearance,
+                                      p.frontier_margin, p.frontier_progress)
+        tried = 0
+        for sx, sy in subs:
+            # Face the goal from the subgoal (the next plan walks on that way); near it, its yaw.
+            syaw = math.atan2(gy - sy, gx - sx) if math.hypot(gx - sx, gy - sy) > 0.5 else gyaw
+            sl, sr = goal_feet((sx, sy, syaw), p.spacing)
+            sok, sz, _ = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (sl, sr)]))
+            if not sok.all() or abs(sz[0] - sz[1]) > 0.02 or body_hits(sx, sy, syaw, float(min(sz))):
+                continue
+            tried += 1
+            sub = plan_footsteps(left, right, (sx, sy, syaw), height, origin, resolution, planes, collides,
+                                 params, first=first, stood=stood, partial=False)
+            if sub.ok and sub.footsteps:
+                sub.partial, sub.subgoal, sub.partial_reason = True, (sx, sy, syaw), reason
+                sub.seconds = time.process_time() - t0
+                return sub
+            if tried >= p.frontier_tries:
+                break
+        return done([], False, f"{reason} (and no reachable known ground is "
+                               f"{p.frontier_progress:.2f} m nearer the goal)", expanded)
+
     # The goal stance's footholds and body.
     gl, gr = goal_feet((gx, gy, gyaw), p.spacing)
     gok, gz, gwhy = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (gl, gr)]))
     if not gok.all():
         what = {1: "unknown (unmapped) terrain", 2: "an edge or uneven ground"}[int(gwhy[~gok][0])]
-        return done([], False, f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is on {what}")
+        reason = f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is on {what}"
+        return frontier(reason) if int(gwhy[~gok][0]) == 1 else done([], False, reason)
     goal_z = {"left": float(gz[0]), "right": float(gz[1])}
     if abs(goal_z["left"] - goal_z["right"]) > p.max_step_height:
         return done([], False, f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) straddles a height change")
@@ -712,8 +813,8 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
     rejected = {"collision": 0, "foothold": 0, "height change": 0, "swing path": 0}
     while openq:
         if expanded >= p.max_expansions or time.process_time() - t0 > p.time_limit:
-            return done([], False, f"no plan: search gave up after {expanded} expansions "
-                                   f"({time.process_time() - t0:.2f} s)", expanded)
+            return frontier(f"no plan: search gave up after {expanded} expansions "
+                            f"({time.process_time() - t0:.2f} s)", expanded)
         _, _, i = heapq.heappop(openq)
         ki = key(SIDE[i], X[i], Y[i], TH[i])
         if ki in closed:
@@ -788,8 +889,8 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
             j = add(xa, ya, tha, za, swing_side, i, g)
             heapq.heappush(openq, (g + p.weight * heuristic(mxn, myn, yawn), j, j))
     worst = max(rejected, key=rejected.get)
-    return done([], False, f"no plan: the goal is unreachable ({expanded} placements explored; "
-                           f"most candidate steps refused by {worst})", expanded)
+    return frontier(f"no plan: the goal is unreachable ({expanded} placements explored; "
+                    f"most candidate steps refused by {worst})", expanded)
 
 
 def _swing_ok(terrain: _Terrain, p: PlannerParams, frm: tuple[float, float, float], to: Footstep) -> bool:
