@@ -13,10 +13,17 @@ remaining landings from the localization error as it goes (thesis §4.6.2, ch. 6
   ``SkillContext.gait_from_map`` (gait <- map) take the feet there and the footsteps back.
 * **Unknown terrain policy**: with a map, cells never observed (and beyond the hole filling) are
   not footholds, except the ground under and between the current soles (the robot stands on it,
-  even when its own body hides it); a goal on unknown terrain fails with that reason. With no map
+  even when its own body hides it). With no map
   at all (no world ``map``, e.g. the ``flat`` scene without sensors) the floor is taken as flat
   at the current feet's height and free: the walk is then the odometry-only, obstacle-blind walk
   of the executive issue, planned by the same search.
+* **Receding horizon**: a goal on unknown terrain or beyond the heightmap's 8 x 8 m window (the
+  valve stance seen from the door), or one no plan reaches over known ground, is walked toward
+  through partial plans: the planner plans to the reachable known place nearest the goal (a few
+  tens of cm inside the known area, facing the goal); the walk takes ``horizon_steps`` footsteps
+  of it and re-plans from the foot in flight on the grown map (as for a moved goal), until a
+  plan reaches the goal. It fails with the unknown-terrain reason only when no known ground
+  brings the robot nearer the goal.
 * **Online footstep correction (Eq. 6.1)**: at every landing the transform the plan was made
   with (gait <- odom, through the fused ``pose``) is compared with the current one; the error
   (dx, dy, dyaw) between where the plan says the robot is and where localization says it is, less
@@ -61,6 +68,7 @@ LEG_LIMIT_C = 95.0  # refuse to start walking with a leg joint this hot (T_max i
 CORRECTION_DEADBAND = (0.005, math.radians(0.3))  # m, rad: smaller errors are left alone
 LATERAL_REPAIR_STEP, LATERAL_REPAIR_MAX = 0.01, 0.10  # m
 MAX_STEP_CORRECTION = (0.03, math.radians(2.0))  # m, rad added per footstep by Eq. 6.1
+MAX_PARTIAL_PLANS = 200  # receding-horizon plans per walk (each >= 0.3 m of progress)
 
 
 # Stances the robot has stood on, per world model, in the map's (odometry-origin) frame: the ground
@@ -166,6 +174,9 @@ class WalkBehaviour(SkillBehaviour):
         self._T_plan = np.eye(4)  # gait <- odom when planned
         self._dz_frame = 0.0  # gait z minus map z
         self._stance_seen = -1
+        self._partial = False  # the plan walked now ends at a subgoal short of the goal
+        self._partial_plans = 0
+        self._plan_landed = 0  # landed_count when the plan walked now was adopted
 
     # --- frames ----------------------------------------------------------------------------------
     def goal_map(self) -> tuple[float, float, float] | None:
@@ -223,14 +234,16 @@ class WalkBehaviour(SkillBehaviour):
                                        size)
             collides = body_box_check(cmap, size, self.params["body_forward"], self.params["foot_band"])
         plan = plan_footsteps(lo, ro, goal_o, height, origin, res, planes, collides, self.planner_params(),
-                              first=first, stood=tuple(stood_on(self.context.world)))
+                              first=first, stood=tuple(stood_on(self.context.world)),
+                              partial=bool(self.params["receding_horizon"]))
         plan.footsteps = transform_footsteps(plan.footsteps, T_go)
         self.last_plan = plan
         self._T_plan = T_go
         # Map heights -> the controller's: the planner matched the ground under the feet.
         self._dz_frame = min(left.z, right.z) - plan.start_z if math.isfinite(plan.start_z) else 0.0
-        self.log.debug("%s: plan %s in %.3f s (%d expansions, %s)", self.name, "ok" if plan.ok else "failed",
-                       plan.seconds, plan.expanded, "map" if hm is not None else "no map")
+        self.log.debug("%s: plan %s in %.3f s (%d expansions, %s)%s", self.name, "ok" if plan.ok else "failed",
+                       plan.seconds, plan.expanded, "map" if hm is not None else "no map",
+                       f"; partial, to {plan.subgoal} ({plan.partial_reason})" if plan.partial else "")
         return plan
 
     def _collision_map(self, amap, lo: Footstep, ro: Footstep, low, high, size) -> CollisionMap:
@@ -259,7 +272,11 @@ class WalkBehaviour(SkillBehaviour):
                     & (pts[:, 2] >= z0 + 0.05) & (pts[:, 2] <= z0 + size[2] + 0.05))
         return CollisionMap(pts[~own], counts[~own], resolution=0.05)
 
-    def _adopt(self, steps: list[Footstep], goal_map, goal_gait) -> None:
+    def _adopt(self, steps: list[Footstep], goal_map, goal_gait, partial: bool = False) -> None:
+        if partial:
+            self._partial_plans += 1
+        self._partial = partial
+        self._plan_landed = self.controller.landed_count
         self._planned = list(steps)
         self._carried = [np.zeros(3) for _ in steps]
         self._goal_sent = tuple(goal_map)
@@ -277,11 +294,15 @@ class WalkBehaviour(SkillBehaviour):
         if not plan.footsteps:
             self.feedback_message = "already at the goal"
             return Status.SUCCESS
+        if plan.partial and self._partial_plans >= MAX_PARTIAL_PLANS:
+            return self.fail(f"{plan.partial_reason} (still {self._error(goal_gait)[0]:.2f} m "
+                             f"away after {self._partial_plans} partial plans)")
         steps = plan.footsteps
         self.controller.walk(steps)
         self.footsteps = steps
-        self._adopt(steps, self.goal_map(), goal_gait)
-        self._attempts += 1
+        self._adopt(steps, self.goal_map(), goal_gait, plan.partial)
+        if not plan.partial:  # a partial plan is progress by construction: not a retry
+            self._attempts += 1
         self._sent_at = self.now
         self._landed = -1
         timeout = self.params["timeout"]
@@ -289,12 +310,15 @@ class WalkBehaviour(SkillBehaviour):
             timeout = 5.0 + 1.5 * STEP_TIME_S * (len(steps) + 2)
         self._deadline = self.now + timeout
         self.feedback_message = (f"walking {len(steps)} footsteps to ({goal_gait[0]:.2f}, {goal_gait[1]:.2f}, "
-                                 f"{goal_gait[2]:.2f}) (planned in {plan.seconds:.2f} s)")
+                                 f"{goal_gait[2]:.2f}) (planned in {plan.seconds:.2f} s"
+                                 + (", partial: toward it over known ground)" if plan.partial else ")"))
         self.log.debug("%s: %s", self.name, self.feedback_message)
         return Status.RUNNING
 
-    def _replan_in_flight(self, goal_gait: tuple[float, float, float], snap) -> Status:
-        """Replace the footsteps after the one in flight with a plan to the new goal."""
+    def _replan_in_flight(self, goal_gait: tuple[float, float, float], snap, horizon: bool = False) -> Status:
+        """Replace the footsteps after the one in flight with a plan to the new goal (``horizon``:
+        to the same goal on the grown map, the walked plan being partial: when no plan is found
+        the walk goes on with the old one, which is still good)."""
         remaining = self.controller.remaining_footsteps()
         if not remaining:
             return Status.RUNNING
@@ -305,15 +329,21 @@ class WalkBehaviour(SkillBehaviour):
         feet = {landing.side: landing, partner.side: partner}
         plan = self._plan(feet["left"], feet["right"], self.goal_map(), snap, first=other(landing.side))
         if not plan.ok:
+            if horizon:
+                self._plan_landed = self.controller.landed_count  # try again a few steps on
+                self.feedback_message = f"receding horizon: keeping the partial plan ({plan.reason})"
+                return Status.RUNNING
             self.controller.stop()
             return self.fail(f"goal moved: {plan.reason}")
         steps = plan.footsteps or [beside(landing, FEET_SPACING)]
         applied = self.controller.replace_footsteps(steps)  # False: applied at the next single support
         self.footsteps = [landing] + steps
-        self._adopt([landing] + steps, self.goal_map(), goal_gait)
+        self._adopt([landing] + steps, self.goal_map(), goal_gait, plan.partial)
         self._replans += 1
         self._deadline = max(self._deadline, self.now + 5.0 + 1.5 * STEP_TIME_S * (len(steps) + 2))
-        self.feedback_message = f"goal moved: replanned {len(steps)} footsteps{'' if applied else ' (pending)'}"
+        why = "receding horizon" if horizon else "goal moved"
+        self.feedback_message = (f"{why}: replanned {len(steps)} footsteps{' (partial)' if plan.partial else ''}"
+                                 f"{'' if applied else ' (pending)'}")
         return Status.RUNNING
 
     def _correct(self, snap) -> None:
@@ -421,6 +451,9 @@ class WalkBehaviour(SkillBehaviour):
                 self._landed = c.landed_count
                 if moved:
                     return self._replan_in_flight(goal, snap)
+                if (self._partial and c.landed_count - self._plan_landed >= self.params["horizon_steps"]
+                        and len(c.remaining_footsteps()) > 1):
+                    return self._replan_in_flight(goal, snap, horizon=True)
                 if self.params["correct"]:
                     self._correct(snap)
             return Status.RUNNING
@@ -470,6 +503,9 @@ class WalkSkill(Skill):
         Parameter("body_height", "float", 1.75, "body box height above the soles [m]"),
         Parameter("body_forward", "float", 0.0, "body box centre ahead of the stance midpoint [m] "
                   "(more when carrying)"),
+        Parameter("receding_horizon", "bool", True, "walk toward a goal on unknown terrain or beyond the map's "
+                  "window through partial plans over known ground, re-planned as the map grows"),
+        Parameter("horizon_steps", "int", 4, "footsteps of a partial plan walked before re-planning"),
         Parameter("foot_band", "float", 0.22, "band above the soles left out of the collision check [m] "
                   "(steps are stepped on, §4.6.2; above the 0.16 m highest step and its 5 cm octree cells)"),
     )
