@@ -240,3 +240,22 @@ def test_partial_plan_walks_toward_a_goal_beyond_the_known_map():
     # A goal on known ground is planned to exactly, partial or not.
     exact = plan_footsteps(LEFT, RIGHT, (2.0, 0.0, 0.0), unknown, ORIGIN, RES, partial=True)
     assert exact.ok and not exact.partial and exact.subgoal is None
+
+
+def test_a_goal_stance_in_collision_is_backed_off_along_its_facing():
+    table = (1.0, 1.8, 0.55, 1.15, 0.75)  # a table top's edge 5 cm ahead of the goal's body box
+    pts = box_points([table])
+    pts = pts[(pts[:, 2] > 0.6) | (pts[:, 2] < 0.05)]  # the top only (and the floor): no legs
+    check = body_box_check(CollisionMap(pts))
+    goal = (1.4, 0.40, math.pi / 2)  # body box front at y = 0.60: in the table
+    h = terrain([])
+    hit = plan_footsteps(LEFT, RIGHT, goal, h, ORIGIN, RES, collides=check)
+    assert not hit.ok and "in collision" in hit.reason
+    plan = plan_footsteps(LEFT, RIGHT, goal, h, ORIGIN, RES, collides=check, backoff=0.25)
+    assert plan.ok and 0.05 <= plan.backed_off <= 0.25, plan.reason
+    x, y, yaw = stance_xy(plan.footsteps)
+    assert x == pytest.approx(1.4, abs=0.02) and y == pytest.approx(0.40 - plan.backed_off, abs=0.02)
+    assert not check(x, y, math.pi / 2, 0.0)
+    assert_walkable(plan.footsteps)
+    far = plan_footsteps(LEFT, RIGHT, (1.4, 0.85, math.pi / 2), h, ORIGIN, RES, collides=check, backoff=0.1)
+    assert not far.ok and "in collision" in far.reason and "behind it" in far.reason

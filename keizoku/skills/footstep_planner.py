@@ -163,6 +163,9 @@ class FootstepPlan:
             map's window); walk some of it and plan again as the map grows.
         subgoal: that subgoal stance (x, y, yaw), None for a plan to the goal.
         partial_reason: why the goal itself could not be planned to ("" for a plan to the goal).
+        backed_off: the goal stance was in collision with the map: the plan ends this far behind
+            it along its facing, at the nearest stance that is not (``plan_footsteps``'s
+            ``backoff``) [m].
     """
 
     footsteps: list[Footstep]
@@ -175,6 +178,7 @@ class FootstepPlan:
     partial: bool = False
     subgoal: tuple[float, float, float] | None = None
     partial_reason: str = ""
+    backed_off: float = 0.0
 
 
 def actions(p: PlannerParams) -> np.ndarray:
@@ -611,7 +615,7 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
                    origin: Sequence[float] | None = None, resolution: float = 0.02, planes: Sequence = (),
                    collides: Collision | None = None, params: PlannerParams = PlannerParams(),
                    first: str | None = None, stood: Sequence[tuple[Footstep, Footstep]] = (),
-                   partial: bool = False) -> FootstepPlan:
+                   partial: bool = False, backoff: float = 0.0) -> FootstepPlan:
     """Plan footsteps from the current feet to a stance goal on a heightmap.
 
     Args:
@@ -632,6 +636,11 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
             the reachable known place nearest the goal instead (``_Terrain.frontier_goals``:
             a few tens of cm inside the known area, facing the goal), marked ``partial``; fail
             only when no such place brings the robot ``frontier_progress`` nearer the goal.
+        backoff: a goal stance in collision with the map (a stance planned from a recognised
+            object a few cm too close to the furniture it stands on, or the map's 5 cm cells
+            reaching into the body box) is moved back along its facing, 5 cm at a time up to
+            this far, to the first stance that is free and on good footholds (``backed_off``);
+            0: fail [m].
 
     Returns:
         A :class:`FootstepPlan`; ``ok`` False with a one-line ``reason`` when no plan exists.
@@ -733,7 +742,20 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
     if abs(goal_z["left"] - goal_z["right"]) > p.max_step_height:
         return done([], False, f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) straddles a height change")
     if body_hits(gx, gy, gyaw, min(goal_z.values())):
-        return done([], False, f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is in collision with the map")
+        reason = f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is in collision with the map"
+        cg, sg = math.cos(gyaw), math.sin(gyaw)
+        for d in np.arange(0.05, backoff + 1e-9, 0.05):
+            bx, by = gx - d * cg, gy - d * sg
+            bl, br = goal_feet((bx, by, gyaw), p.spacing)
+            bok, bz, _ = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (bl, br)]))
+            if not bok.all() or abs(bz[0] - bz[1]) > p.max_step_height or body_hits(bx, by, gyaw, float(min(bz))):
+                continue
+            sub = plan_footsteps(left, right, (bx, by, gyaw), height, origin, resolution, planes, collides,
+                                 params, first=first, stood=stood, partial=partial)
+            sub.backed_off = float(d)
+            sub.seconds = time.process_time() - t0
+            return sub
+        return done([], False, reason + (f" (and up to {backoff:.2f} m behind it)" if backoff > 0 else ""))
     goal_foot = {"left": Footstep("left", gl.x, gl.y, gyaw, goal_z["left"]),
                  "right": Footstep("right", gr.x, gr.y, gyaw, goal_z["right"])}
     if terrain.height is not None and math.hypot(gx - mx, gy - my) > p.heuristic_cell * 3:

@@ -24,6 +24,11 @@ remaining landings from the localization error as it goes (thesis §4.6.2, ch. 6
   of it and re-plans from the foot in flight on the grown map (as for a moved goal), until a
   plan reaches the goal. It fails with the unknown-terrain reason only when no known ground
   brings the robot nearer the goal.
+* **Goal stance in collision**: a stance goal whose body box hits the map (planned from a
+  recognised object a few cm too near the furniture under it: the box on its table, where the
+  body box's front is ~10 cm from the table edge, less the map's 5 cm cells and the recognition's
+  and localization's errors) is moved back along its facing, 5 cm at a time up to ``backoff``, to
+  the nearest free stance; the walk succeeds there (a manipulation skill walks in the rest itself).
 * **Online footstep correction (Eq. 6.1)**: at every landing the transform the plan was made
   with (gait <- odom, through the fused ``pose``) is compared with the current one; the error
   (dx, dy, dyaw) between where the plan says the robot is and where localization says it is, less
@@ -177,10 +182,17 @@ class WalkBehaviour(SkillBehaviour):
         self._partial = False  # the plan walked now ends at a subgoal short of the goal
         self._partial_plans = 0
         self._plan_landed = 0  # landed_count when the plan walked now was adopted
+        self._backoff = 0.0  # how far behind the goal (along its facing) the plan in use ends
 
     # --- frames ----------------------------------------------------------------------------------
     def goal_map(self) -> tuple[float, float, float] | None:
-        return self.param("goal")
+        """The stance walked to (map frame): the goal, moved back by the back-off the last plan
+        needed (``backoff``: the goal stance was in collision)."""
+        g = self.param("goal")
+        if g is None or self._backoff <= 0.0:
+            return g
+        x, y, yaw = (float(v) for v in g)
+        return x - self._backoff * math.cos(yaw), y - self._backoff * math.sin(yaw), yaw
 
     def _gait_from_odom(self, snap) -> np.ndarray:
         """gait <- odometry origin (the accumulated map's frame), planar."""
@@ -235,9 +247,14 @@ class WalkBehaviour(SkillBehaviour):
             collides = body_box_check(cmap, size, self.params["body_forward"], self.params["foot_band"])
         plan = plan_footsteps(lo, ro, goal_o, height, origin, res, planes, collides, self.planner_params(),
                               first=first, stood=tuple(stood_on(self.context.world)),
-                              partial=bool(self.params["receding_horizon"]))
+                              partial=bool(self.params["receding_horizon"]), backoff=float(self.params["backoff"]))
         plan.footsteps = transform_footsteps(plan.footsteps, T_go)
         self.last_plan = plan
+        if plan.ok:
+            if plan.backed_off and plan.backed_off != self._backoff:
+                self.log.info("%s: the goal stance is in collision with the map: walking to %.2f m behind it",
+                              self.name, plan.backed_off)
+            self._backoff = plan.backed_off
         self._T_plan = T_go
         # Map heights -> the controller's: the planner matched the ground under the feet.
         self._dz_frame = min(left.z, right.z) - plan.start_z if math.isfinite(plan.start_z) else 0.0
@@ -284,7 +301,7 @@ class WalkBehaviour(SkillBehaviour):
 
     def _send(self, goal_gait: tuple[float, float, float], snap) -> Status:
         left, right = self.controller.standing_feet()
-        plan = self._plan(left, right, self.goal_map(), snap)
+        plan = self._plan(left, right, self.param("goal"), snap)
         if not plan.ok:
             if self._attempts:
                 d, a = self._error(goal_gait)
@@ -327,7 +344,7 @@ class WalkBehaviour(SkillBehaviour):
         # then goes a full step past the landing foot, not half a step.
         partner = beside(landing, FEET_SPACING)
         feet = {landing.side: landing, partner.side: partner}
-        plan = self._plan(feet["left"], feet["right"], self.goal_map(), snap, first=other(landing.side))
+        plan = self._plan(feet["left"], feet["right"], self.param("goal"), snap, first=other(landing.side))
         if not plan.ok:
             if horizon:
                 self._plan_landed = self.controller.landed_count  # try again a few steps on
@@ -505,6 +522,8 @@ class WalkSkill(Skill):
                   "(more when carrying)"),
         Parameter("receding_horizon", "bool", True, "walk toward a goal on unknown terrain or beyond the map's "
                   "window through partial plans over known ground, re-planned as the map grows"),
+        Parameter("backoff", "float", 0.25, "a goal stance in collision with the map is moved back along its "
+                  "facing up to this far, to the nearest free stance (0: fail) [m]"),
         Parameter("horizon_steps", "int", 4, "footsteps of a partial plan walked before re-planning"),
         Parameter("foot_band", "float", 0.22, "band above the soles left out of the collision check [m] "
                   "(steps are stepped on, §4.6.2; above the 0.16 m highest step and its 5 cm octree cells)"),
