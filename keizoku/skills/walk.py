@@ -73,6 +73,7 @@ LEG_LIMIT_C = 95.0  # refuse to start walking with a leg joint this hot (T_max i
 CORRECTION_DEADBAND = (0.005, math.radians(0.3))  # m, rad: smaller errors are left alone
 LATERAL_REPAIR_STEP, LATERAL_REPAIR_MAX = 0.01, 0.10  # m
 MAX_STEP_CORRECTION = (0.03, math.radians(2.0))  # m, rad added per footstep by Eq. 6.1
+LEVEL_FOR_CORRECTION_M = 0.03  # Eq. 6.1 waits while the footsteps around the one in flight change height more
 MAX_PARTIAL_PLANS = 200  # receding-horizon plans per walk (each >= 0.3 m of progress)
 
 
@@ -368,6 +369,14 @@ class WalkBehaviour(SkillBehaviour):
         remaining = self.controller.remaining_footsteps()
         k = len(self._planned) - len(remaining)  # index of the foot in flight in the plan
         if len(remaining) < 2 or k < 0 or k >= len(self._planned):
+            return
+        # Not across a height change: footholds onto and off a step are placed against its edge,
+        # and moving them by the localization's correction (which jumps as the view changes on
+        # the step) put a foot near the edge and the robot fell stepping down (step_valve seed 0).
+        # The correction waits until the plan is level again; receding-horizon plans are short.
+        around = [self._planned[k - 1]] if k >= 1 else []
+        zs = [f.z for f in around + remaining[:3]]
+        if max(zs) - min(zs) > LEVEL_FOR_CORRECTION_M:
             return
         # Full correction: the plan's footsteps taken with today's gait <- odom instead of the
         # one they were planned with (localization moved the map under the gait frame).
