@@ -5,8 +5,8 @@ the run's style: with ``during`` every approach recognises its target while walk
 (thesis ch. 6 §3), with ``stop`` the robot stops, recognises, plans and moves. The targets'
 poses always come from the recognisers (world key ``targets``); what the mission knows
 beforehand is only the layout an operator would brief: roughly where the door, the table, the
-place to put the box and the valve are, used as the first stance goals and gaze points
-(``*_HINT``) until the recognisers have seen the real thing.
+place to put the box and the valve are, used as the first stance goals (and, for the box, which
+the camera recognises, the gaze point: ``*_HINT``) until the recognisers have seen the real thing.
 
 The same blocks are the missions' *tasks* for the teleop supervisor (``build_tasks``): the
 operator's ``open door``, ``carry box to <place>``, ``turn valve`` and ``go to <target>``.
@@ -48,8 +48,8 @@ def door(ctx: Any) -> py_trees.behaviour.Behaviour:
     """Approach the door recognising it, open it (the skill plans its own stance), walk through."""
     approach = ctx.approach("approach_door", target="door", planner=StandOff(distance=1.0),
                             initial_goal=DOOR_APPROACH)
-    return _seq("door", _looking(ctx, "approach_door_looking", approach, DOOR_HINT),
-                ctx.skill("open_door", name="open_door", walk_through=1.0))
+    # No gaze: the door is recognised on the lidar's accumulated cloud, which needs no head turn.
+    return _seq("door", approach, ctx.skill("open_door", name="open_door", walk_through=1.0))
 
 
 def pick_box(ctx: Any) -> py_trees.behaviour.Behaviour:
@@ -90,8 +90,9 @@ def valve(ctx: Any, hand: str = "right") -> py_trees.behaviour.Behaviour:
     vx, vy, _ = VALVE_HINT
     approach = ctx.approach("approach_valve", target="valve", planner=ValveStance(hand=hand),
                             initial_goal=(vx - VALVE_APPROACH_DISTANCE, vy, 0.0))
-    return _seq("valve", _looking(ctx, "approach_valve_looking", approach, VALVE_HINT),
-                ctx.skill("turn_valve", name="turn_valve", target="valve", turns=1.0, hand=hand))
+    # No gaze (the valve is recognised on the accumulated cloud); with the head turned toward the
+    # valve the robot fell stepping down the step in step_valve seed 0, without it it did not.
+    return _seq("valve", approach, ctx.skill("turn_valve", name="turn_valve", target="valve", turns=1.0, hand=hand))
 
 
 def go_to(ctx: Any, target: str) -> py_trees.behaviour.Behaviour:

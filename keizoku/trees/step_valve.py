@@ -22,13 +22,10 @@ def _valve(context):
 
     approach = context.approach("approach_valve", target="valve", planner=ValveStance(hand="right"),
                                 initial_goal=(VALVE_HINT[0] - 1.5, VALVE_HINT[1], 0.0))
-    look = context.skill("look_at", name="approach_valve/look", target=VALVE_HINT, hold=True)
-    looking = py_trees.composites.Parallel(
-        name="approach_valve_looking",
-        policy=py_trees.common.ParallelPolicy.SuccessOnSelected(children=[approach], synchronise=False),
-        children=[approach, look])
+    # No gaze: the valve is recognised on the lidar's accumulated cloud (with the head turned toward
+    # it the robot fell stepping down, seed 0).
     turn = context.skill("turn_valve", name="turn_valve", target="valve", turns=1.0, hand="right")
-    return py_trees.composites.Sequence(name="valve", memory=True, children=[looking, turn])
+    return py_trees.composites.Sequence(name="valve", memory=True, children=[approach, turn])
 
 
 def build_tree(context):
