@@ -41,6 +41,20 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def log_to_stderr(verbose: bool, prefix: str = "keizoku"):
+    """Records flow at INFO (a recording keeps them); the terminal shows warnings, or INFO with -v.
+
+    Returns the handler added to the root logger (remove it when the command ends)."""
+    import logging
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(logging.INFO if verbose else logging.WARNING)
+    handler.setFormatter(logging.Formatter(f"{prefix}: %(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(handler)
+    logging.getLogger("keizoku").setLevel(logging.INFO)
+    return handler
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     if args.walk_demo:
         from keizoku.benchmarks.walking import walk_demo
@@ -98,12 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from keizoku.executive.progress import ProgressLine
     from keizoku.executive.runner import Runner
 
-    # Records flow at INFO (the recording keeps them); the terminal shows warnings, or INFO with -v.
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setLevel(logging.INFO if args.verbose else logging.WARNING)
-    handler.setFormatter(logging.Formatter("keizoku: %(levelname)s %(name)s: %(message)s"))
-    logging.getLogger().addHandler(handler)
-    logging.getLogger("keizoku").setLevel(logging.INFO)
+    handler = log_to_stderr(args.verbose)
     runner = Runner(args.mission, scene=args.scene, seed=args.seed, style=args.style, realtime=args.realtime,
                     record=args.record, resume=args.resume, sensors=not args.no_sensors,
                     checkpoint=args.checkpoint, checkpoint_period=args.checkpoint_period,

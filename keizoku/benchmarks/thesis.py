@@ -90,8 +90,7 @@ THERMAL_LIMIT = Experiment(name="thermal_limit", description="high-load hold wit
 def thermal_estimate_trial(seed: int, options: dict[str, Any]) -> dict[str, Any]:
     from keizoku.benchmarks import thermal
 
-    out = dict(thermal.bench_thermal(seed=seed) if "seed" in _params(thermal.bench_thermal)
-               else thermal.bench_thermal())
+    out = dict(thermal.bench_thermal(seed=seed))
     out.setdefault("success", True)
     return out
 
@@ -112,15 +111,6 @@ def recognition_trial(seed: int, options: dict[str, Any]) -> dict[str, Any]:
 
 RECOGNITION = Experiment(name="recognition", description="valve detection error walking vs standing",
                          trial=recognition_trial, default_seeds=3, timeout_s=3600.0)
-
-
-def _params(fn: Any) -> set[str]:
-    import inspect
-
-    try:
-        return set(inspect.signature(fn).parameters)
-    except (TypeError, ValueError):
-        return set()
 
 
 # --------------------------------------------------------------------------------------------

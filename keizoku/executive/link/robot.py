@@ -111,7 +111,7 @@ class RobotLink:
                 flags.add("at_rest")
         if sup.paused:
             flags.add("paused")
-        if sup._stops:
+        if sup.stopping:
             flags.add("stopped")
         if sup.proposal is not None:
             flags.add("waiting")

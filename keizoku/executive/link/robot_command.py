@@ -9,8 +9,6 @@ deployment key (``--key-file`` or ``$KEIZOKU_LINK_KEY``).
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,11 +40,9 @@ def run(args: argparse.Namespace) -> int:
     from keizoku.executive.runner import Runner
     from keizoku.executive.teleop.supervisor import Supervisor
 
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setLevel(logging.INFO if args.verbose else logging.WARNING)
-    handler.setFormatter(logging.Formatter("keizoku robot: %(levelname)s %(name)s: %(message)s"))
-    logging.getLogger().addHandler(handler)
-    logging.getLogger("keizoku").setLevel(logging.INFO)
+    from keizoku.cli import log_to_stderr
+
+    log_to_stderr(args.verbose, "keizoku robot")
     key = load_key(args.key_file)
     mission = load_mission(args.mission)
     sup = Supervisor(mission, autonomy=args.autonomy)

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from keizoku.executive.teleop.lifecycle import STATE_CODES, CommandState
+
 MAGIC = 0x4B  # "K"
 REASON_BYTES = 48
 
@@ -96,15 +98,11 @@ class CommandStatus:
     reason: str = ""
 
     def pack(self) -> bytes:
-        from keizoku.executive.teleop.lifecycle import CommandState, STATE_CODES
-
         r = self.reason.encode("utf-8")[:REASON_BYTES].decode("utf-8", "ignore").encode("utf-8")
         return _STATUS.pack(self.id & 0xFFFFFFFF, STATE_CODES[CommandState(self.state)], len(r)) + r
 
     @classmethod
     def unpack(cls, b: bytes) -> "CommandStatus":
-        from keizoku.executive.teleop.lifecycle import CommandState
-
         cid, code, n = _STATUS.unpack(b[:_STATUS.size])
         return cls(cid, list(CommandState)[code].value, b[_STATUS.size:_STATUS.size + n].decode("utf-8", "replace"))
 

@@ -41,7 +41,7 @@ import py_trees
 
 from keizoku.executive.common import Status
 from keizoku.executive.loader import Mission, MissionContext, check_tree
-from keizoku.executive.teleop.commands import Command, CommandError, Kind, parse
+from keizoku.executive.teleop.commands import TASK_SUBTREES, Command, CommandError, Kind, parse
 from keizoku.executive.teleop.lifecycle import CommandBook, CommandRecord, CommandState
 from keizoku.executive.tree import failure_reason
 
@@ -218,15 +218,16 @@ class Supervisor:
     def controller(self):
         return self.context.skill_context.controller
 
+    @property
+    def stopping(self) -> bool:
+        """A stop or pause is waiting for the robot to come to rest."""
+        return bool(self._stops)
+
     def running_command(self) -> int:
         for slot in (self.task, self.motion):
             if slot is not None:
                 return slot.record.id
         return 0
-
-    def _record(self, cid: int, text: str) -> CommandRecord:
-        rec = self.book.receive(cid, text, self.now)
-        return rec
 
     def process(self) -> None:
         """Handle every command that arrived since the last tick."""
@@ -237,7 +238,7 @@ class Supervisor:
             if cid < 0:  # internal (lost link)
                 self._pause(None)
                 continue
-            rec = self._record(cid, text)
+            rec = self.book.receive(cid, text, self.now)
             try:
                 cmd = parse(text)
             except CommandError as exc:
@@ -295,10 +296,7 @@ class Supervisor:
         elif k in (Kind.MOVE, Kind.TURN):
             self._motion(cmd, rec)
         else:  # task-level subtree selection
-            key = {Kind.OPEN_DOOR: "open door", Kind.TURN_VALVE: "turn valve", Kind.CARRY: "carry",
-                   Kind.GO_TO: "go to"}[k]
-            args = {kk: v for kk, v in cmd.args.items()}
-            self._start_task(key, args, rec, by_operator=True)
+            self._start_task(TASK_SUBTREES[k], dict(cmd.args), rec, by_operator=True)
 
     # --- stop / pause ------------------------------------------------------------------------------
     def _halt_slots(self, reason: str, keep_task: bool = False) -> None:
@@ -365,7 +363,7 @@ class Supervisor:
             raise CommandError(f"{key}: {exc}") from None
         if rec is None:
             self._robot_ids += 1
-            rec = self._record(ROBOT_IDS | self._robot_ids, f"{key} (robot)")
+            rec = self.book.receive(ROBOT_IDS | self._robot_ids, f"{key} (robot)", self.now)
         self.root.add_child(node)
         self.task = _Slot(node, rec, key, args)
         self.book.set(rec.id, CommandState.STARTED, self.now)
