@@ -44,7 +44,9 @@ def first_run(tmp_path_factory):
     assert summary.success, summary.failure_reason
     return {"dir": d, "tree": tree, "ckpt": ckpt, "runner": runner,
             "temperature": np.array(runner.world.value("joint_temperature").temperature),
-            "map": runner.world.value("map"), "pose": runner.world.value("pose")}
+            "map": runner.world.value("map"), "pose": runner.world.value("pose"),
+            "sources": dict(runner.world.value("pose_sources")),
+            "truth": runner.backend.ground_truth().base_position.copy()}
 
 
 def test_a_run_writes_checkpoints_periodically_and_at_the_end(first_run):
@@ -69,7 +71,12 @@ def test_resume_brings_back_temperatures_map_and_pose(first_run, tmp_path):
         np.testing.assert_array_equal(runner.world.value("pose").mean, pose_ckpt.mean)
         ests = {e.name: e for e, _ in runner.estimators}
         assert ests["map"].latest.cloud.n == m_ckpt.cloud.n  # the map builder took its state back
-        np.testing.assert_allclose(ests["localization"].pf.mean[:2], pose_ckpt.mean[:2], atol=0.05)
+        loc = ests["localization"]
+        # the particle filter (odom) and the SLAM correction came back: together, the map pose
+        sources = {k: np.round(v.mean[:3], 3).tolist() for k, v in first_run["sources"].items()}
+        restored = loc.T_map_odom() @ np.array([*loc.pf.mean[:3], 1.0])
+        np.testing.assert_allclose(restored[:2], pose_ckpt.mean[:2], atol=0.05, err_msg=f"at the checkpoint: {sources}, true base {np.round(first_run['truth'], 3).tolist()}")
+        assert loc.slam_ok
         first = runner.backend.read()
         housing = np.asarray(first.motor_temperature)
         # the walk warmed the windings: a fresh start from the housing thermistors would be colder

@@ -449,16 +449,20 @@ class LocalizationNode(Estimator):
     # --- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         return {"pf": self.pf.state_dict(), "mode": self.mode, "gait_T": self.gait_T.tolist(),
-                "T_map_odom2": self.T_map_odom2.tolist(),
+                "T_map_odom2": self.T_map_odom2.tolist(), "slam_ok": self.slam_ok,
                 "started": self._started}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Resume the estimate and the SLAM correction; the VO chain restarts from the estimate and
-        the 2-D map is rebuilt from the next revolutions (it is not part of the checkpoint)."""
+        the 2-D map is rebuilt from the next revolutions (it is not part of the checkpoint).
+
+        The correction is applied from the first tick: the published pose stays in ``map`` and does
+        not jump back to the odometry frame until the rebuilt map gives the next match."""
         self.pf.load_state_dict(state["pf"])
         self.mode = state.get("mode", "walk")
         self.pf.set_model(self.models[self.mode])
         self.T_map_odom2 = np.asarray(state["T_map_odom2"], dtype=float)
+        self.slam_ok = bool(state.get("slam_ok", np.any(self.T_map_odom2 != 0.0)))
         self._initial_pose = self.pf.mean.copy()
         self._initial_cov = self.pf.cov.copy()
         self._started = False
