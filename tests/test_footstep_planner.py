@@ -14,7 +14,14 @@ import pytest
 
 from keizoku.control.footsteps import Footstep, validate_sequence, wrap_angle
 from keizoku.skills.footstep_planner import (
-    PlannerParams, body_box_check, plan_footsteps, plane_labels, soles_overlap, within_limits)
+    PlannerParams,
+    body_box_check,
+    evaluate_footholds,
+    plan_footsteps,
+    plane_labels,
+    soles_overlap,
+    within_limits,
+)
 from keizoku.world_model.mapping import CollisionMap
 from keizoku.world_model.types import Plane
 
@@ -139,6 +146,39 @@ def test_steps_up_onto_the_step_on_its_plane_and_down_the_far_side(height):
             assert f.z == pytest.approx(cells[0], abs=1e-4)  # snapped to the plane, not the noise
         if goal[0] > 2.5:
             assert plan.footsteps[-1].z == pytest.approx(0.0, abs=1e-4)
+
+
+def test_overlapping_planes_give_footholds_the_height_the_heightmap_shows():
+    """Where several planes cover a foothold, the one the heightmap under the sole agrees with
+    wins, whatever the order of the list, and no plane moves a foot more than the snap tolerance
+    off the surface the heightmap shows (issue 7: a smeared map's floor layers put alternate
+    footsteps 2 cm apart on a flat floor)."""
+    X, _ = grid()
+    h = np.zeros(SHAPE, np.float32)
+    # Region A (x < 2): the floor at 0 with stripes 2.2 cm deep, 2 rows of every 5 (the laser
+    # lines of scans placed with a pose a few cm off): the median of a sole there can sit on a
+    # stripe, the floor is still at 0.
+    rows = np.arange(SHAPE[0])[:, None] % 5 < 2
+    h[(X < 2.0) & rows] = -0.022
+    # Region B (2 <= x < 4): a surface at -0.022 (where the map's lower layer is all it shows).
+    h[(X >= 2.0) & (X < 4.0)] = -0.022
+    # Region C (x >= 4): +0.02 with only the floor plane over it (2 cm off: within the old 2.5 cm
+    # snap, beyond the 1.5 cm one).
+    h[X >= 4.0] = 0.02
+    h += np.random.default_rng(1).uniform(-0.003, 0.003, SHAPE).astype(np.float32)
+    # Layers first: the order must not decide.
+    planes = [rect_plane(-1, 4, -3, 3, -0.022), rect_plane(-1, 9, -3, 3, 0.0)]
+    ys = np.arange(-1.0, 1.0, 0.03)
+
+    def poses(x0, x1):
+        return np.array([[x, y, 0.0] for x in np.arange(x0, x1, 0.05) for y in ys])
+
+    ok, z = evaluate_footholds(poses(0.3, 1.8), h, ORIGIN, RES, planes)
+    assert ok.all() and np.abs(z).max() < 1e-6, f"floor footholds at {np.unique(np.round(z, 3))}"
+    ok, z = evaluate_footholds(poses(2.3, 3.7), h, ORIGIN, RES, planes)
+    assert ok.all() and np.abs(z + 0.022).max() < 1e-6, np.unique(np.round(z, 3))
+    ok, z = evaluate_footholds(poses(4.3, 6.0), h, ORIGIN, RES, planes)
+    assert ok.all() and np.abs(z - 0.02).max() < 0.004, np.unique(np.round(z, 3))  # the heightmap's, not 0
 
 
 def test_a_step_too_high_is_not_climbed_and_the_planner_says_why():

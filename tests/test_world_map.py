@@ -487,3 +487,77 @@ def test_heightmap_cells_keep_their_top_layer_and_remember_tiles_left_behind():
         g.follow(np.array([x, 0.0]))
     back = g.snapshot()
     assert abs(back.height_at(0.55, 0.55) - 0.30) < 0.02 and abs(back.height_at(-0.31, -0.31) - 1.2) < 1e-6
+
+
+def _grid_points(a0, a1, b0, b1, step=0.025):
+    a, b = np.meshgrid(np.arange(a0, a1, step), np.arange(b0, b1, step), indexing="ij")
+    return a.ravel(), b.ravel()
+
+
+def test_a_floor_smeared_into_layers_is_one_plane_and_the_step_top_stays_apart():
+    """Scans placed with poses a few cm off (stepping down) leave a surface in layers +-2 cm apart
+    (issue 7, step_valve seed 0: four floor planes z = 0.000 .. -0.025 over the room): they are one
+    floor and one wall; the 13 cm step top on the floor is a plane of its own."""
+    parts = []
+    for z, (x0, x1, y0, y1) in ((0.0, (-1, 5, -3, 3)), (0.02, (1, 5, -3, 1)), (-0.02, (0, 4, -2, 3))):
+        x, y = _grid_points(x0, x1, y0, y1)
+        keep = ~((x > 1.5) & (x < 2.1) & (np.abs(y) < 0.6))  # under the step block
+        parts.append(np.c_[x[keep], y[keep], np.full(keep.sum(), z)])
+    x, y = _grid_points(1.5, 2.1, -0.6, 0.6)
+    parts.append(np.c_[x, y, np.full(len(x), 0.13)])
+    for xw, (y0, y1) in ((5.0, (-3, 3)), (4.98, (-3, 0.5)), (5.02, (-1, 3))):  # the wall ahead, smeared
+        y, z = _grid_points(y0, y1, 0.05, 2.5)
+        parts.append(np.c_[np.full(len(y), xw), y, z])
+    pts = np.concatenate(parts)
+    pts += np.random.default_rng(0).normal(0.0, 0.003, pts.shape)
+    vp = np.array([0.0, 0.0, 1.0])
+
+    def kinds(planes):
+        floors = [p for p in planes if p.tilt() < math.radians(3) and abs(p.height_at(2.5, 0.0)) < 0.05]
+        walls = [p for p in planes if abs(p.normal[0]) > math.cos(math.radians(3))]
+        tops = [p for p in planes if p.tilt() < math.radians(3) and p.contains_xy(1.8, 0.0)
+                and abs(p.height_at(1.8, 0.0) - 0.13) < 0.01]
+        return floors, walls, tops
+
+    import dataclasses
+
+    floors, walls, _ = kinds(M.detect_planes(pts, vp, dataclasses.replace(M.PlaneParams(), merge_distance=0.0)))
+    assert len(floors) >= 2 and len(walls) >= 2, "the cloud does not reproduce the layered planes"
+    planes = M.detect_planes(pts, vp)
+    floors, walls, tops = kinds(planes)
+    assert len(floors) == 1, [(round(p.height_at(2.5, 0.0), 3), p.inliers) for p in floors]
+    assert len(walls) == 1, [(round(-p.offset / p.normal[0], 3), p.inliers) for p in walls]
+    assert len(tops) == 1 and tops[0] is not floors[0]
+    floor, wall = floors[0], walls[0]
+    assert abs(floor.height_at(2.5, 0.0)) <= 0.01 and floor.tilt() <= math.radians(1.0)
+    assert abs(-wall.offset / wall.normal[0] - 5.0) <= 0.01
+    for x, y in ((-0.8, -2.8), (4.8, 2.8), (3.9, -1.9)):  # the merged polygon covers the layers' extent
+        assert floor.contains_xy(x, y)
+
+
+def test_merge_planes_joins_only_near_coincident_overlapping_same_facing_planes():
+    from keizoku.world_model.types import Plane
+
+    def rect(x0, x1, z, inliers, up=True, tilt=0.0):
+        poly = np.array([[x0, -1, z], [x1, -1, z + (x1 - x0) * tilt], [x1, 1, z + (x1 - x0) * tilt],
+                         [x0, 1, z]])
+        n = np.array([-tilt, 0.0, 1.0]) / math.hypot(tilt, 1.0)
+        c = poly.mean(axis=0)
+        n = n if up else -n
+        return Plane(normal=n, offset=float(-n @ c), inliers=inliers, polygon=poly, centroid=c)
+
+    floor = rect(0, 4, 0.0, 1000)
+    angle = math.radians(3.0)
+    # A layer 3 cm below, listed first: merged into the better supported floor, which keeps its height.
+    out = M.merge_planes([rect(1, 3, -0.03, 200), floor], 0.04, angle)
+    assert len(out) == 1 and out[0].inliers == 1200 and abs(out[0].height_at(2.0, 0.0)) < 1e-9
+    kept = [
+        rect(1, 3, -0.06, 200),  # too far below
+        rect(5, 7, 0.0, 200),  # coplanar but apart (no overlap)
+        rect(1, 3, 0.0, 200, up=False),  # the other face
+        rect(1, 3, -0.05, 200, tilt=math.tan(math.radians(5))),  # tilted 5 deg (a ramp)
+    ]
+    for other in kept:
+        assert len(M.merge_planes([floor, other], 0.04, angle)) == 2, other
+    # Patches of one RANSAC round (split on purpose) are never merged with each other.
+    assert len(M.merge_planes([floor, rect(1, 3, -0.01, 200)], 0.04, angle, groups=[0, 0])) == 2

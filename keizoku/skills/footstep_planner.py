@@ -74,6 +74,15 @@ class PlannerParams:
             within ``plane_tolerance`` of it, no cell rises above it by more than
             ``bump_tolerance`` and none drops below it by more than ``drop_tolerance`` (an edge;
             shallower dips are taken for map noise under a plane fitted on the whole cloud) [m].
+            Of several planes whose polygons cover the sole's centre, the one nearest the height
+            the sole rests on (below) is taken.
+        snap_tolerance: a foothold on a plane gets the plane's height only when the height the
+            sole rests on or its cells' median is within this of it, else the height it rests
+            on: snapping corrects the heightmap's noise, it must not move a foot onto a surface
+            the heightmap does not show there (a smeared floor's layers 2 cm apart) [m].
+        sole_percentile: the height a sole rests on is this percentile of its cells' heights (a
+            rigid sole rests on the top of what is under it; the stripes a few cm deep that
+            mis-placed scans leave do not hold it, and 10 % of cells are left for noise) [%].
         edge_margin: the sole rectangle checked is grown by this [m] (keeps heels off edges).
         swing_clearance: the swing foot's path may pass over terrain at most this much above the
             higher of its two ends [m] (the controller lifts the swing foot 6 cm above the higher
@@ -110,6 +119,8 @@ class PlannerParams:
     climb_height: float = 0.04
     flat_tolerance: float = 0.03
     plane_tolerance: float = 0.025
+    snap_tolerance: float = 0.015
+    sole_percentile: float = 90.0
     bump_tolerance: float = 0.03
     drop_tolerance: float = 0.08
     edge_margin: float = 0.01
@@ -299,6 +310,48 @@ def plane_labels(height: np.ndarray, origin: Sequence[float], resolution: float,
     return labels, used
 
 
+def plane_masks(shape: tuple[int, int], origin: Sequence[float], resolution: float, planes: Sequence,
+                max_tilt: float = math.radians(10.0)) -> tuple[np.ndarray, list]:
+    """The heightmap cells each near-horizontal (walkable) plane's polygon covers.
+
+    Returns:
+        ``(masks, used)``: (P, H, W) bool, one layer per plane of ``used`` (the planes whose
+        polygon meets the grid).
+    """
+    H, W = shape
+    layers, used = [], []
+    for pl in planes:
+        n = np.asarray(pl.normal, float)
+        poly = np.asarray(pl.polygon, float)
+        if abs(n[2]) < math.cos(max_tilt) or len(poly) < 3:
+            continue
+        cols = (poly[:, 0] - origin[0]) / resolution
+        rows = (poly[:, 1] - origin[1]) / resolution
+        if cols.max() < 0 or rows.max() < 0 or cols.min() > W or rows.min() > H:
+            continue
+        mask = np.zeros((H, W), np.uint8)
+        cv2.fillConvexPoly(mask, np.round(np.stack([cols, rows], axis=1) * 16).astype(np.int32), 1,
+                           lineType=cv2.LINE_8, shift=4)
+        if mask.any():
+            layers.append(mask > 0)
+            used.append(pl)
+    return (np.stack(layers) if layers else np.zeros((0, H, W), bool)), used
+
+
+def _quantiles(h: np.ndarray, *percents: float) -> list[np.ndarray]:
+    """Row-wise percentiles of (k, n) values, linear between order statistics, from one sort
+    (rows holding NaN give meaningless values: the caller masks them as unknown)."""
+    srt = np.sort(h, axis=1)
+    n = h.shape[1]
+    out = []
+    for q in percents:
+        pos = q / 100.0 * (n - 1)
+        i = math.floor(pos)
+        j = min(i + 1, n - 1)
+        out.append(srt[:, i] + (pos - i) * (srt[:, j] - srt[:, i]))
+    return out
+
+
 def _despeckle(height: np.ndarray) -> np.ndarray:
     """3 x 3 median of the heightmap where all nine cells are known (a new array).
 
@@ -330,8 +383,8 @@ class _Terrain:
         self.height = _despeckle(np.asarray(height, dtype=np.float32))
         self.origin = np.asarray(origin, float)
         self.res = float(resolution)
-        # Cells near a plane (within the drop tolerance: the foothold test below is the strict one).
-        self.labels, self.planes = plane_labels(self.height, self.origin, self.res, planes, p.drop_tolerance)
+        # Where each walkable plane's polygon lies (the foothold test picks among them).
+        self.masks, self.planes = plane_masks(self.height.shape, self.origin, self.res, planes)
         # Plane coefficients for z = a x + b y + c.
         self.coef = np.array([[-pl.normal[0] / pl.normal[2], -pl.normal[1] / pl.normal[2],
                                -pl.offset / pl.normal[2]] for pl in self.planes]).reshape(-1, 3)
@@ -403,30 +456,36 @@ class _Terrain:
         known = (inside & self.known3[r, cc]).all(axis=1)
         hi = self.hmax[r, cc].max(axis=1)
         lo = self.hmin[r, cc].min(axis=1)
-        # On a plane: the plane the sole's centre cell is near (its polygon, within the wide
-        # tolerance), the median of the sole's cells within plane_tolerance of it, nothing under
-        # the sole rising above it by more than bump_tolerance and nothing dropping below it by
-        # more than drop_tolerance (an edge: a step's is 10-15 cm). Shallower dips are the map's,
-        # not the floor's (scans placed with a pose a few cm off while stepping down leave such
+        # On a plane: of the planes whose polygon covers the sole's centre, the one nearest the
+        # height the sole rests on (overlapping planes: a floor's hull also covers the step on
+        # it, and a smeared map may hold layers; the list's order must not decide), the median
+        # of the sole's cells within plane_tolerance of it, nothing under the sole rising above
+        # it by more than bump_tolerance and nothing dropping below it by more than
+        # drop_tolerance (an edge: a step's is 10-15 cm). Shallower dips are the map's, not the
+        # floor's (scans placed with a pose a few cm off while stepping down leave such
         # stripes): the plane, fitted on the whole accumulated cloud, is the better height
-        # (ch. 6 §2.2).
+        # (ch. 6 §2.2) - when the resting height or the median is within snap_tolerance of it;
+        # farther, the resting height is kept rather than moving the foot onto a surface the
+        # heightmap does not show there.
         ci, cr, ccc = self._index(poses[:, :2])
-        l0 = np.where(ci, self.labels[cr, ccc], -1)
         h = np.where(inside, self.height[r, cc], np.nan)
-        with np.errstate(invalid="ignore"):
-            med = np.median(h, axis=1)
+        med, top = _quantiles(h, 50.0, self.p.sole_percentile)
         flat = known & (hi - lo <= self.p.flat_tolerance)
         z = np.where(known, 0.5 * (hi + lo), np.nan)
-        on_plane = known & (l0 >= 0)
-        if self.coef.size:
-            cf = self.coef[np.maximum(l0, 0)]
-            zp = cf[:, 0] * poses[:, 0] + cf[:, 1] * poses[:, 1] + cf[:, 2]
+        on_plane = np.zeros(k, bool)
+        if len(self.planes):
+            cover = self.masks[:, cr, ccc] & ci[None, :]  # (P, k)
+            zp = self.coef[:, :1] * poses[None, :, 0] + self.coef[:, 1:2] * poses[None, :, 1] + self.coef[:, 2:]
             with np.errstate(invalid="ignore"):
-                on_plane &= ((np.abs(med - zp) <= self.p.plane_tolerance) & (hi <= zp + self.p.bump_tolerance)
-                             & (lo >= zp - self.p.drop_tolerance))
-            z = np.where(on_plane, zp, z)
-        else:
-            on_plane[:] = False
+                dev = np.where(cover, np.abs(zp - top[None, :]), np.inf)
+                dev = np.where(np.isnan(dev), np.inf, dev)
+                best = np.argmin(dev, axis=0)
+                cols = np.arange(k)
+                zb, db = zp[best, cols], dev[best, cols]
+                on_plane = known & (np.abs(med - zb) <= self.p.plane_tolerance) \
+                    & (hi <= zb + self.p.bump_tolerance) & (lo >= zb - self.p.drop_tolerance)
+                snap = (db <= self.p.snap_tolerance) | (np.abs(med - zb) <= self.p.snap_tolerance)
+            z = np.where(on_plane, np.where(snap, zb, top), z)
         ok = on_plane | flat
         why = np.where(ok, 0, np.where(~known, 1, 2)).astype(np.int8)
         return ok, z, why

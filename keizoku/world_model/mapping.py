@@ -1563,6 +1563,11 @@ class PlaneParams:
         patch_cell: raster cell for splitting a plane's inliers into connected patches [m].
         patch_gap: gaps up to this many cells are bridged (the laser's stripes) [cells].
         min_count: voxels with fewer points are ignored (isolated noise).
+        merge_distance: one surface's smear [m]: a found plane also takes the points within this
+            of it out of the search (the layers a few cm off that scans placed with a pose error
+            leave), and planes found apart are merged when within this of a better supported one
+            (:func:`merge_planes`).
+        merge_angle: normals of planes merged differ by at most this [rad].
         seed: RANSAC seed: the same snapshot gives the same planes (stepped mode is reproducible).
     """
 
@@ -1577,6 +1582,8 @@ class PlaneParams:
     patch_cell: float = 0.10
     patch_gap: int = 2
     min_count: int = 1
+    merge_distance: float = 0.04
+    merge_angle: float = math.radians(3.0)
     seed: int = 0
 
 
@@ -1664,16 +1671,109 @@ def _patches(uv: np.ndarray, cell: float, gap: int) -> np.ndarray:
     return labels[ij[:, 0], ij[:, 1]]
 
 
+def _hull_uv(uv: np.ndarray) -> tuple[np.ndarray, float]:
+    """Convex hull of 2D points, counter-clockwise, and its area."""
+    import cv2
+
+    hull = cv2.convexHull(np.ascontiguousarray(uv, dtype=np.float32)).reshape(-1, 2).astype(float)
+    x, y = hull[:, 0], hull[:, 1]
+    area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    if area < 0:  # counter-clockwise seen from the normal's side
+        hull, area = hull[::-1], -area
+    return hull, area
+
+
+def merge_planes(planes: Sequence[Plane], distance: float, angle: float,
+                 groups: Sequence[int] | None = None) -> tuple[Plane, ...]:
+    """Merge near-coincident planes: one surface smeared into layers becomes one plane.
+
+    Scans placed with a pose a few cm off (localization error while stepping) leave a surface's
+    points in layers; RANSAC with a 2 cm band finds each as its own plane, all overlapping, and a
+    foothold or a wall would then get whichever comes first. Planes are taken by support (largest
+    first); each joins the first larger one (the group's root) whose normal is within ``angle`` of
+    its own, whose plane all its polygon's corners lie within ``distance`` of, and whose
+    (merged) polygon overlaps its own. The merged plane keeps the root's normal and offset (the
+    layer most points agree on: the mode of the smear, not a mean pulled by the ghost layers),
+    the convex hull of all members' polygons on that plane, and their summed support.
+
+    Args:
+        planes: detected planes.
+        distance: largest distance of a member's polygon corner from the root's plane [m].
+        angle: largest angle between the normals [rad] (normals are oriented towards the
+            viewpoint, so the two faces of a thin wall never merge).
+        groups: optional id per plane; planes with the same id are never merged (the patches one
+            plane's inliers were split into on purpose: a step top and a coplanar surface beyond
+            a gap).
+
+    Returns:
+        The merged planes, sorted by support, largest first.
+    """
+    import cv2
+
+    planes = list(planes)
+    if len(planes) < 2:
+        return tuple(planes)
+    gid = list(range(len(planes))) if groups is None else [int(g) for g in groups]
+    order = sorted(range(len(planes)), key=lambda i: -planes[i].inliers)
+    cos_max = math.cos(angle)
+    merged: list[dict] = []  # root, basis, members, hull (uv on the root's plane), ids
+    for i in order:
+        pl = planes[i]
+        n = np.asarray(pl.normal, float)
+        poly = np.asarray(pl.polygon, float)
+        home = None
+        for g in merged:
+            root = g["root"]
+            if gid[i] in g["ids"] or float(n @ root.normal) < cos_max:
+                continue
+            if abs(float(pl.centroid @ root.normal) + root.offset) > distance:
+                continue
+            uv, _ = _hull_uv((poly - root.centroid) @ g["basis"].T)
+            inter, _ = cv2.intersectConvexConvex(g["hull"].astype(np.float32), uv.astype(np.float32))
+            if inter > 0.0:
+                home = g
+                break
+        if home is None:
+            b = _plane_basis(np.asarray(pl.normal, float))
+            hull, _ = _hull_uv((poly - pl.centroid) @ b.T)
+            merged.append({"root": pl, "basis": b, "members": [pl], "hull": hull, "ids": {gid[i]}})
+            continue
+        home["members"].append(pl)
+        home["ids"].add(gid[i])
+        home["hull"], _ = _hull_uv(np.concatenate([home["hull"], (poly - home["root"].centroid) @ home["basis"].T]))
+    out = []
+    for g in merged:
+        root, members = g["root"], g["members"]
+        if len(members) == 1:
+            out.append(root)
+            continue
+        n, d = np.asarray(root.normal, float), float(root.offset)
+        w = np.array([m.inliers for m in members], float)
+        cs = np.array([m.centroid for m in members], float)
+        off = cs @ n + d
+        c = (w[:, None] * (cs - off[:, None] * n)).sum(axis=0) / w.sum()
+        rms = math.sqrt(float(np.sum(w * (np.array([m.rms for m in members]) ** 2 + off ** 2)) / w.sum()))
+        uv = (np.concatenate([np.asarray(m.polygon, float) for m in members]) - c) @ g["basis"].T
+        hull, area = _hull_uv(uv)
+        out.append(Plane(normal=n, offset=d, inliers=int(w.sum()), polygon=c + hull @ g["basis"], centroid=c,
+                         area=area, rms=rms, stamp=root.stamp))
+    out.sort(key=lambda p: -p.inliers)
+    return tuple(out)
+
+
 def detect_planes(points: np.ndarray, viewpoint: np.ndarray, params: PlaneParams = PlaneParams(),
                   counts: np.ndarray | None = None, stamp: float = 0.0) -> tuple[Plane, ...]:
-    """Planes in a cloud snapshot: iterated RANSAC, least-squares refit, connected patches.
+    """Planes in a cloud snapshot: iterated RANSAC, least-squares refit, connected patches, merged.
 
     A pure function of its inputs (and the seed), so it can run in a worker thread on an immutable
     snapshot while the map keeps accumulating (ch. 6 §2.2). Steps: crop to ``roi_radius`` around the
     viewpoint; downsample (5 cm); repeatedly find the best plane (:func:`ransac_plane`), refit it by
-    least squares on its inliers and remove them; split each plane's inliers into connected patches
-    (a step top and a coplanar surface beyond a gap are different footholds); refit each patch on
-    its own inliers; polygon = convex hull of the patch on the plane.
+    least squares on its inliers and remove them, with the points within ``merge_distance`` of
+    it (a surface smeared by pose errors: the layers are not other surfaces, and would take the
+    rounds a step top needs); split each plane's inliers into connected patches (a step top and a
+    coplanar surface beyond a gap are different footholds); refit each patch on its own inliers;
+    polygon = convex hull of the patch on the plane; finally merge near-coincident overlapping
+    planes of different rounds (:func:`merge_planes`).
 
     Args:
         points: (n, 3) cloud (voxel centroids) in the odometry frame.
@@ -1685,8 +1785,6 @@ def detect_planes(points: np.ndarray, viewpoint: np.ndarray, params: PlaneParams
     Returns:
         Planes sorted by inlier count, largest first.
     """
-    import cv2
-
     pts = np.asarray(points, dtype=float)
     vp = np.asarray(viewpoint, dtype=float)
     keep = np.hypot(pts[:, 0] - vp[0], pts[:, 1] - vp[1]) <= params.roi_radius
@@ -1695,7 +1793,9 @@ def detect_planes(points: np.ndarray, viewpoint: np.ndarray, params: PlaneParams
     rest = voxel_downsample(pts[keep], params.downsample)
     rng = np.random.default_rng(params.seed)
     planes: list[Plane] = []
-    for _ in range(params.max_planes):
+    rounds: list[int] = []
+    absorb = max(params.distance, params.merge_distance)
+    for round_no in range(params.max_planes):
         if len(rest) < params.min_inliers:
             break
         found = ransac_plane(rest, params.distance, rng, params.hypotheses, params.score_points,
@@ -1707,8 +1807,9 @@ def detect_planes(points: np.ndarray, viewpoint: np.ndarray, params: PlaneParams
         if np.count_nonzero(inl) < params.min_inliers:
             break
         n, d, _ = fit_plane(rest[inl])
-        inl = np.abs(rest @ n + d) <= params.distance
-        plane_pts, rest = rest[inl], rest[~inl]
+        dist = np.abs(rest @ n + d)
+        inl = dist <= params.distance
+        plane_pts, rest = rest[inl], rest[dist > absorb]
         if len(plane_pts) < params.min_inliers:
             continue
         basis = _plane_basis(n)
@@ -1728,17 +1829,12 @@ def detect_planes(points: np.ndarray, viewpoint: np.ndarray, params: PlaneParams
             b = _plane_basis(pn)
             c = patch.mean(axis=0)
             c = c - (pn @ c + pd) * pn
-            uv = ((patch - c) @ b.T).astype(np.float32)
-            hull = cv2.convexHull(uv).reshape(-1, 2).astype(float)
-            x, y = hull[:, 0], hull[:, 1]
-            area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-            if area < 0:  # counter-clockwise seen from the normal's side
-                hull, area = hull[::-1], -area
+            hull, area = _hull_uv((patch - c) @ b.T)
             polygon = c + hull @ b
             planes.append(Plane(normal=pn, offset=pd, inliers=len(patch), polygon=polygon, centroid=c,
                                 area=area, rms=rms, stamp=stamp))
-    planes.sort(key=lambda p: -p.inliers)
-    return tuple(planes)
+            rounds.append(round_no)
+    return merge_planes(planes, params.merge_distance, params.merge_angle, rounds)
 
 
 # ------------------------------------------------------------------------------------------------
