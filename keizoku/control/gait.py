@@ -11,7 +11,11 @@ feasibility check here walked a primitive-shape JAXON with it, and it walks this
 * a walk-at-velocity mode (footsteps generated a few steps ahead from a velocity command);
 * a CoM height that follows the support feet's height (PlaCo's is constant in the world), so the
   robot can climb a step without crouching into its knee limit;
-* the target base velocity and waist height that localization uses as its control input.
+* the target base velocity and waist height that localization uses as its control input;
+* touchdown adaptation: the swing foot stops descending where its F/T sensor feels the floor, or
+  keeps searching a little lower when the floor is not there at the planned time (see
+  ``_adapt_heights``), and that measured height is carried into the support phase, the CoM height
+  and the foot's next lift-off. The footholds a map gives are never better than a few cm.
 
 Everything here is on the controller's clock and in the gait frame (see ``footsteps``).
 """
@@ -53,6 +57,11 @@ class GaitParams:
     max_step_backward: float = 0.15
     max_step_side: float = 0.10
     max_step_turn: float = 0.30
+    # Touchdown adaptation (``GaitGenerator._adapt_heights``).
+    adapt_landing: bool = True
+    touchdown_force: float = 100.0  # N: the swing foot's sole force that means it reached the floor
+    touchdown_search_speed: float = 0.15  # m/s: descent below the planned height while not in contact
+    max_height_adaptation: float = 0.04  # m: a foot's height from its plan, either way
 
     def placo(self) -> placo.HumanoidParameters:
         p = placo.HumanoidParameters()
@@ -111,6 +120,13 @@ class GaitGenerator:
                             Footstep.from_matrix("right", robot.get_T_world_right()))
         self.planned: list[Footstep] = []  # not yet landed, the one in flight first
         self.landed: list[Footstep] = []  # planned poses of the footsteps that landed
+        # Measured-minus-planned sole heights from touchdown adaptation (per foot, carried while
+        # it stands), and the stabiliser's foot force difference correction (set every step()).
+        self.height_offset = {"left": 0.0, "right": 0.0}
+        self.height_correction = {"left": 0.0, "right": 0.0}
+        self.folded = False  # this step() moved height_correction into height_offset (a lift-off)
+        self.touchdowns: list[tuple[str, float, float]] = []  # (side, t, height offset) per landing
+        self._touchdown: _Touchdown | None = None  # the swing in progress or just ended
 
     # --- commands ------------------------------------------------------------------------------
     @property
@@ -122,8 +138,8 @@ class GaitGenerator:
         if self.trajectory is None:
             return self._stand_feet
         tt = min(self.t, self.trajectory.t_end)
-        return (Footstep.from_matrix("left", self.trajectory.get_T_world_left(tt)),
-                Footstep.from_matrix("right", self.trajectory.get_T_world_right(tt)))
+        return (Footstep.from_matrix("left", self.trajectory.get_T_world_left(tt)).moved(dz=self.height_offset["left"]),
+                Footstep.from_matrix("right", self.trajectory.get_T_world_right(tt)).moved(dz=self.height_offset["right"]))
 
     def walk(self, footsteps: Sequence[Footstep]) -> None:
         """Walk a footstep list. While walking, the remaining footsteps are replaced."""
@@ -175,8 +191,19 @@ class GaitGenerator:
         return self._replace_after_landing(list(footsteps))
 
     # --- per tick ------------------------------------------------------------------------------
-    def step(self, dt: float) -> GaitTargets:
-        """Advance the clock by ``dt``; note landings; return the targets."""
+    def step(self, dt: float, foot_force: dict | None = None,
+             correction: tuple[float, float] | None = None) -> GaitTargets:
+        """Advance the clock by ``dt``; note landings; return the targets.
+
+        Args:
+            foot_force: side -> measured vertical sole force [N] (touchdown adaptation; None: off).
+            correction: (left, right) sole height corrections [m] from the stabiliser's foot force
+                difference control, added to the feet's targets. At each lift-off they are folded
+                into the feet's height offsets (``folded`` is set: the caller zeroes its own).
+        """
+        self.folded = False
+        if correction is not None:
+            self.height_correction = {"left": float(correction[0]), "right": float(correction[1])}
         if self.trajectory is not None:
             kc = self._key_cache
             # The key at the old t is the one the last tick found after advancing (same trajectory).
@@ -192,34 +219,113 @@ class GaitGenerator:
                 self._replace_after_landing(self._velocity_footsteps())
             elif self._pending is not None:
                 self._replace_after_landing(self._pending)
+            if before[0] == "both" and after[0] != "both":
+                # Lift-off: the double support's force-difference correction becomes part of each
+                # foot's height (the stance foot really stands there; the swing foot's blends out).
+                for side in ("left", "right"):
+                    self.height_offset[side] += self.height_correction[side]
+                    self.height_correction[side] = 0.0
+                self.folded = True
+            if foot_force is not None and self.params.adapt_landing:
+                self._adapt_heights(dt, foot_force)
             if self.t >= self.trajectory.t_end:
                 self._finish()
         return self.targets()
 
+    def _adapt_heights(self, dt: float, foot_force: dict) -> None:
+        """Touchdown adaptation of the swing foot (cf. the landing control of hrpsys-base's stabiliser).
+
+        * Early contact: in the swing's descent, the first tick the sole reads more than
+          ``touchdown_force`` the foot's target stops where it is (``targets``); the measured
+          height, minus the planned one, becomes the foot's ``height_offset`` for the support
+          phase (the CoM height follows it) and the next lift-off (from where the foot stands).
+          Without this the leg keeps extending to the planned height and lifts the body off the
+          other foot: a 1.5 cm early contact tilted the pelvis 15 deg in about a second.
+        * Late contact: if the sole has not touched when the swing ends, the foot keeps descending
+          at ``touchdown_search_speed`` during the double support, up to ``max_height_adaptation``.
+          The support timing does not wait for it: the LIPM CoM plan cannot be paused without a
+          re-plan (PlaCo re-plans only in single support, 15-55 ms), and at 0.15 m/s 3 cm is
+          found in 0.2 s, the double support's length; the stabiliser meanwhile keeps the ZMP on
+          the loaded foot, whose measured CoP it sees.
+        """
+        p = self.params
+        tt = min(self.t, self.trajectory.t_end)
+        part = self._part(tt)
+        lim = p.max_height_adaptation
+        td = self._touchdown
+        if not part.both:
+            side = other(part.support)
+            if td is None or td.side != side or abs(td.t_support - part.support_t_start) > 1e-6:
+                # A new swing: its lift-off height offset blends out as it rises (``targets``).
+                td = self._touchdown = _Touchdown(side, part.support_t_start, self.height_offset[side])
+                self.height_offset[side] = 0.0
+            td.t_end = part.t_end
+            if td.latched:
+                self.height_offset[side] = min(lim, max(-lim, td.z_touch - float(part.landing(side)[2])))
+                return
+            pos, s, down = self._swing(tt, side)
+            if s >= down and foot_force[side] > p.touchdown_force:
+                td.latched, td.z_touch = True, float(pos[2])
+                self.height_offset[side] = min(lim, max(-lim, td.z_touch - float(part.landing(side)[2])))
+                self.touchdowns.append((side, tt, self.height_offset[side]))
+            return
+        if td is None or td.latched or td.t_end is None or abs(part.t_start - td.t_end) > 1e-6:
+            return  # not the double support right after a swing, or that swing has landed
+        side = td.side
+        if foot_force[side] > p.touchdown_force:
+            td.latched = True
+            self.touchdowns.append((side, tt, self.height_offset[side]))
+        else:
+            self.height_offset[side] = max(-lim, self.height_offset[side] - p.touchdown_search_speed * dt)
+
     def targets(self) -> GaitTargets:
+        dz = {s: self.height_offset[s] + self.height_correction[s] for s in ("left", "right")}
         if self.trajectory is None:
             left, right = self._stand_feet
             com = np.array([(left.x + right.x) / 2, (left.y + right.y) / 2,
-                            (left.z + right.z) / 2 + self.params.com_height])
+                            (left.z + right.z + dz["left"] + dz["right"]) / 2 + self.params.com_height])
             yaw = _mean_yaw(left.yaw, right.yaw)
-            return GaitTargets(left.matrix, right.matrix, com, np.zeros(3),
+            TL, TR = left.matrix, right.matrix
+            TL[2, 3] += dz["left"]
+            TR[2, 3] += dz["right"]
+            return GaitTargets(TL, TR, com, np.zeros(3),
                                _rot_z(yaw) @ _rot_y(self.params.trunk_pitch), "both", False)
         tr = self.trajectory
         tt = min(self.t, tr.t_end)
         part = self._part(tt)
         com = np.array(tr.get_p_world_CoM(tt))
-        com[2] = self._support_height(tt) + self.params.com_height
+        # The CoM height follows the support feet's heights as measured by touchdown (and the
+        # force-difference correction), blended over the part as the planned heights are.
+        a = _smooth((tt - part.t_start) / max(part.t_end - part.t_start, 1e-6))
+        dz_from, dz_to = part.height_of(dz, part.side_from), part.height_of(dz, part.side_to)
+        com[2] = self._support_height(tt) + self.params.com_height + dz_from + (dz_to - dz_from) * a
         both = part.both
         support = part.support
         feet = {"left": np.array(tr.get_T_world_left(tt)), "right": np.array(tr.get_T_world_right(tt))}
+        for side in ("left", "right"):
+            feet[side][2, 3] += dz[side]
         if not both:
             flying = other(support)
-            feet[flying][:3, 3] = self._swing_position(tt, flying)
+            pos, s, down = self._swing(tt, flying)
+            td = self._touchdown
+            if td is not None and td.side == flying and abs(td.t_support - part.support_t_start) < 1e-6:
+                if td.latched:
+                    pos[2] = td.z_touch  # on the floor where it was felt
+                elif s < down:
+                    pos[2] += td.offset0 * (1.0 - _smooth(s / down))  # from where it stood
+            pos[2] += self.height_correction[flying]
+            feet[flying][:3, 3] = pos
         return GaitTargets(feet["left"], feet["right"], com, np.array(tr.get_v_world_CoM(tt)),
                            np.array(tr.get_R_world_trunk(tt)), support, True)
 
     def _swing_position(self, t: float, side: str) -> np.ndarray:
-        """Swing-foot position: rise, travel, descend, clearing ``step_height`` above the higher end.
+        """The planned swing-foot position (3,) at ``t`` (see ``_swing``)."""
+        return self._swing(t, side)[0]
+
+    def _swing(self, t: float, side: str) -> tuple[np.ndarray, float, float]:
+        """(planned swing-foot position, swing phase s in [0, 1], phase where the descent starts).
+
+        Swing-foot position: rise, travel, descend, clearing ``step_height`` above the higher end.
 
         PlaCo's swing cubic peaks at an absolute height (``walk_foot_height`` above z = 0) and moves
         the foot forward while it rises: fine on flat floor, but onto or off a step the toe would
@@ -260,7 +366,7 @@ class GaitGenerator:
             z = apex + (end[2] - apex) * _smooth((s - down) / (1.0 - down))
         p = start + h * (end - start)
         p[2] = z
-        return p
+        return p, s, down
 
     def zmp_reference(self) -> np.ndarray:
         """(2,) the planned ZMP now (the LIPM's: CoM minus CoM acceleration / omega^2)."""
@@ -425,6 +531,22 @@ class GaitGenerator:
         self._pending = None
         self._halting = False
         self._halted = False
+        # Standing: the feet are where touchdown found them.
+        self._stand_feet = tuple(f.moved(dz=self.height_offset[f.side]) for f in self._stand_feet)
+        self.height_offset = {"left": 0.0, "right": 0.0}
+        self._touchdown = None
+
+
+@dataclass
+class _Touchdown:
+    """One swing's touchdown adaptation state (``GaitGenerator._adapt_heights``)."""
+
+    side: str
+    t_support: float  # start of its single support (identifies the swing across re-plans)
+    offset0: float  # the foot's height offset at lift-off
+    latched: bool = False
+    z_touch: float = 0.0  # gait-frame sole height where contact was felt
+    t_end: float | None = None  # end of its single support
 
 
 class _Part:
@@ -443,6 +565,9 @@ class _Part:
         self.support_t_start = float(sup.t_start)
         self._tr, self._t = tr, t
         self._landing: dict[str, np.ndarray] = {}
+        # Which feet's height offsets the CoM height follows, from the part's start to its end
+        # (a side, or "both" for their mean), as z_from/z_to follow the planned heights.
+        self.side_from = self.side_to = self.support
         if not self.both:
             # Single support: the stance foot's height, lowered during a step down.
             nxt = tr.get_next_support(t, 1)
@@ -463,6 +588,13 @@ class _Part:
         z_st, z_land = _support_heights(prev, sup)
         self.z_from = z_st - gait.DESCENT * max(0.0, z_st - z_land)
         self.z_to = (zl + zr) / 2 if sup.end else (zl if str(prev.side()) == "right" else zr)
+        self.side_from = str(prev.side())
+        self.side_to = "both" if sup.end else other(self.side_from)
+
+    @staticmethod
+    def height_of(dz: dict, side: str) -> float:
+        """``dz[side]``, or the feet's mean for "both"."""
+        return (dz["left"] + dz["right"]) / 2 if side == "both" else dz[side]
 
     def landing(self, side: str) -> np.ndarray:
         """Where ``side``'s foot lands at the end of this part (the next support's frame), (3,)."""

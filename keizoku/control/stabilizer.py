@@ -17,6 +17,18 @@ stabiliser closes two loops, in the way of hrpsys-base's (Kajita et al. 2010):
    ``d(theta)/dt = (m_meas - m_des) / D - theta / T``; ``theta`` is added to the ankle pitch and
    roll references. The ankles then behave as torque sources, the landing foot settles flat
    instead of rocking on an edge, and moving the CoP is what rotates the body back.
+3. **Foot force difference control** in double support (Kajita et al. 2010, Sec. III-C; hrpsys's
+   ``zctrl``): the desired ZMP splits the vertical load between the feet in proportion to where it
+   lies between them; the feet's relative height ``dz = z_left - z_right`` is controlled so that
+   the measured split follows, ``d(dz)/dt = K_fz ((f_L - f_R) - (f_L,d - f_R,d)) - dz / T_fz``,
+   applied as ``+dz/2`` / ``-dz/2`` on the soles' height references. ``f`` are the floor's
+   reactions (positive up): an overloaded foot (the floor higher under it than planned) is raised.
+   (Written with forces the feet exert on the floor, ``K ((f_L,d - f_R,d) - (f_L - f_R))``, it is
+   the same law; with reactions that sign lowers the overloaded foot: standing on a foot planned
+   1 cm high, it drove dz to its clamp and the robot fell within a second.) A foothold a
+   centimetre or two off its planned height is otherwise a stiff leg carrying the whole body
+   while the other sole hangs. The correction is held in single support and handed over to the
+   gait's per-foot height offsets at each lift-off (``GaitGenerator.step``).
 
 Feeding back the *kinematic* CoM (measured joints) instead was tried first: the commanded motion
 itself is then in the loop with gain k(1 + s/omega) through the servos, which oscillated at once;
@@ -42,6 +54,11 @@ class StabilizerParams:
     zmp_margin: float = 0.02  # m inside the sole for the desired CoP
     foot_length: float = 0.25
     foot_width: float = 0.14
+    # Foot force difference control (double support).
+    force_difference_gain: float = 1.0e-4  # m/(N s): K_fz (about 0.1 m/s for 1000 N of error)
+    force_difference_time: float = 1.0  # s: T_fz, the correction's return to the plan
+    max_foot_height_difference: float = 0.04  # m: |dz| (each foot +-2 cm)
+    force_difference: bool = True
     enabled: bool = True
 
 
@@ -53,6 +70,20 @@ def damping_step(theta: tuple, m_meas: tuple, m_des: tuple, damping: float, retu
         th = th + dt * ((mm - md) / damping - th / return_time)
         out.append(min(limit, max(-limit, th)))
     return out[0], out[1]
+
+
+def force_difference_step(dz: float, f_left: float, f_right: float, share_left: float, gain: float,
+                          time_constant: float, dt: float, limit: float) -> float:
+    """One step of foot force difference control (Kajita et al. 2010).
+
+    ``d(dz)/dt = K ((f_L - f_R) - (f_L,d - f_R,d)) - dz / T`` with the desired split
+    ``f_L,d = share_left (f_L + f_R)``, ``f_R,d = (1 - share_left) (f_L + f_R)``; ``dz`` is
+    ``z_left - z_right`` of the sole height references [m], ``f`` the floor's vertical reactions [N].
+    """
+    total = f_left + f_right
+    err = (f_left - f_right) - (2.0 * share_left - 1.0) * total
+    dz = dz + dt * (gain * err - dz / time_constant)
+    return min(limit, max(-limit, dz))
 
 
 def clamp_to_sole(p, center, yaw: float, half_length: float, half_width: float) -> tuple[float, float]:
@@ -76,6 +107,7 @@ def moment_for_cop(cop, center, yaw: float, fz: float) -> tuple[float, float]:
 class StabilizerOutput:
     zmp_desired: np.ndarray
     ankle_offsets: dict = field(default_factory=dict)  # side -> (roll, pitch) rad
+    foot_height_difference: float = 0.0  # m: dz = z_left - z_right correction
 
 
 class Stabilizer:
@@ -84,7 +116,16 @@ class Stabilizer:
     def __init__(self, params: StabilizerParams | None = None):
         self.params = params or StabilizerParams()
         self.theta = {"left": (0.0, 0.0), "right": (0.0, 0.0)}  # (roll, pitch) rad
+        self.dz = 0.0  # m: foot force difference control's z_left - z_right
         self.last = StabilizerOutput(np.zeros(2), dict(self.theta))
+
+    def foot_height_correction(self) -> tuple[float, float]:
+        """(left, right) sole height corrections [m] for the next IK targets: +-dz/2."""
+        return 0.5 * self.dz, -0.5 * self.dz
+
+    def reset_foot_height(self) -> None:
+        """The correction was taken over by the feet's height offsets (at lift-off)."""
+        self.dz = 0.0
 
     def update(self, zmp_ref: np.ndarray, dcm_error: np.ndarray, feet: dict, wrenches: dict,
                dt: float) -> StabilizerOutput:
@@ -124,6 +165,10 @@ class Stabilizer:
             for s in contact:
                 cx, cy = centers[s]
                 cops[s] = clamp_to_sole((cx + ox, cy + oy), centers[s], yaws[s], hl, hw)
+            if p.enabled and p.force_difference:
+                # The desired ZMP at t along right -> left asks the left foot for share t of the load.
+                self.dz = force_difference_step(self.dz, fz["left"], fz["right"], t, p.force_difference_gain,
+                                                p.force_difference_time, dt, p.max_foot_height_difference)
         offsets = {}
         for s in feet:
             if s in cops and p.enabled:
@@ -135,5 +180,5 @@ class Stabilizer:
                 self.theta[s] = (self.theta[s][0] * decay, self.theta[s][1] * decay)
             offsets[s] = self.theta[s]
         p_d = np.array(p_d)
-        self.last = StabilizerOutput(p_d, offsets)
+        self.last = StabilizerOutput(p_d, offsets, self.dz)
         return self.last

@@ -307,7 +307,12 @@ class WholeBodyController:
         now = frame.stamp
         if self.state is ControlState.FALLEN:
             return self._publish(now, None, t_start)
-        g = self.gait.step(self.dt)
+        # Sole forces for touchdown adaptation; the stabiliser's foot force difference correction
+        # (from the last tick) on the feet's height targets, handed over to the gait at lift-off.
+        forces = {s: float(frame.wrenches[f"{s}_foot"][2]) for s in ("left", "right")}
+        g = self.gait.step(self.dt, forces, self.stabilizer.foot_height_correction())
+        if self.gait.folded:
+            self.stabilizer.reset_foot_height()
         T_base = np.array(self.robot.get_T_world_fbase())  # the commanded base before this solve
         R_model = T_base[:3, :3]
         measured = self.estimator.update(frame.q, frame.dq, frame.imu.orientation, frame.imu.gyro, frame.wrenches,
