@@ -8,7 +8,7 @@ import pytest
 from keizoku.world_model.localization.motion_models import pose_to_matrix
 from keizoku.world_model.localization.node import LocalizationConfig
 from keizoku.world_model.localization.slam import (
-    ScanMatcher2D, lidar_directions, lidar_points, virtual_scan, virtual_scan_angles)
+    MatcherParams, ScanMatcher2D, lidar_directions, lidar_points, virtual_scan, virtual_scan_angles)
 
 ROOM = (-2.0, 8.0, -4.0, 4.0, 0.0, 3.0)  # x0 x1 y0 y1 z0 z1, the "room" scene
 NODE_THICKNESS = LocalizationConfig().virtual_scan_thickness
@@ -125,7 +125,7 @@ def test_scan_matcher_recovers_a_known_offset(offset):
     rng = np.random.default_rng(5)
     a = np.array([0.5, 0.2, 0.3])
     b = a + np.array([offset[0], offset[1], math.radians(offset[2])])
-    sm = ScanMatcher2D()
+    sm = ScanMatcher2D(params=MatcherParams(jump_gate_xy=0.3))  # the matcher's reach, not its gate
     r, ang = _scan_2d(a, rng=rng)
     first = sm.update(r, ang, a)
     assert first.ok and first.integrated
@@ -134,6 +134,41 @@ def test_scan_matcher_recovers_a_known_offset(offset):
     assert res.ok, res.reason
     assert np.hypot(*(res.pose[:2] - b[:2])) < 0.01
     assert abs(math.degrees(res.pose[2] - b[2])) < 0.2
+
+
+def test_scan_matcher_refuses_a_jump_the_filter_could_not_have_drifted_and_allows_it_after_travel():
+    rng = np.random.default_rng(6)
+    sm = ScanMatcher2D()
+    a = np.array([0.5, 0.2, 0.3])
+    assert sm.update(*_scan_2d(a, rng=rng), a).ok
+    # the prior says the robot stood still; the scan is 13 cm away: an alias, not a correction
+    b = a + np.array([0.13, 0.0, 0.0])
+    res = sm.update(*_scan_2d(b, rng=rng), a)
+    assert not res.ok and "gate" in res.reason and not res.integrated
+    np.testing.assert_array_equal(res.pose, a)
+    # after 2 m of travel by the prior (a filter drifts a few cm per 10 m), 13 cm is plausible
+    for k in range(1, 5):
+        sm.update(np.full(1440, np.nan), virtual_scan_angles(), a + np.array([0.5 * k * (-1) ** k, 0.0, 0.0]))
+    res = sm.update(*_scan_2d(b, rng=rng), a)
+    assert res.ok, res.reason
+    assert np.hypot(*(res.pose[:2] - b[:2])) < 0.01
+
+
+def test_scan_matcher_maps_a_new_room_at_the_prior():
+    """A scan that hardly overlaps the map (through a door) is mapped where the filter says."""
+    rng = np.random.default_rng(7)
+    sm = ScanMatcher2D()
+    a = np.array([0.5, 0.2, 0.3])
+    r, ang = _scan_2d(a, rng=rng)
+    assert sm.update(np.where(np.abs(ang) < 0.5, r, np.nan), ang, a).ok  # only a 57 deg wedge mapped
+    b = a + np.array([0.3, 0.0, 0.0])
+    res = sm.update(*_scan_2d(b, rng=rng), b)
+    assert not res.ok and "matched the map" in res.reason
+    assert res.integrated  # at the prior: the next scan has the whole room to match against
+    c = b + np.array([0.05, -0.03, 0.0])
+    res = sm.update(*_scan_2d(c, rng=rng), b)
+    assert res.ok, res.reason
+    assert np.hypot(*(res.pose[:2] - c[:2])) < 0.01
 
 
 def test_scan_matcher_refuses_too_few_points():

@@ -260,6 +260,15 @@ class MatcherParams:
     update_distance: float = 0.2  # m moved before the map takes a new scan ...
     update_angle: float = math.radians(5.0)  # ... or turned
     max_correction_jump: float = 0.3  # m: a match this far from its prior is refused
+    # The prior comes from the particle filter, which drifts a few cm per 10 m: a match that moves
+    # the robot further from it than that drift since the last accepted match is an alias (a new
+    # room seen through a door, half the scan on the old room), not a correction (door_valve
+    # seed 0: a 13 cm jump through the doorway, the filter within 3 cm of the truth).
+    jump_gate_xy: float = 0.06  # m allowed with no travel since the last accepted match ...
+    jump_gate_per_m: float = 0.05  # ... plus this per metre travelled (capped by max_correction_jump)
+    # A scan that overlaps the map too little to be matched (a new room) is mapped at the prior,
+    # so the map grows with the filter's estimate instead of staying blind to where the robot is.
+    map_unmatched_at_prior: bool = True
 
 
 @dataclass(frozen=True)
@@ -283,6 +292,8 @@ class ScanMatcher2D:
         self.params = params or MatcherParams()
         self.grid: OccupancyGrid | None = None
         self._last_integrated: np.ndarray | None = None
+        self._last_prior: np.ndarray | None = None
+        self.travel_since_match = 0.0  # m travelled (by the priors) since the last accepted match
         self.updates = 0
 
     def update(self, ranges: np.ndarray, angles: np.ndarray, prior) -> MatchResult:
@@ -300,15 +311,30 @@ class ScanMatcher2D:
             self._last_integrated = prior
             return MatchResult(prior, True, None, 1.0, pts.shape[0], pts.shape[0], np.zeros((3, 3)), True,
                                time.perf_counter() - t0)
+        p = self.params
+        if self._last_prior is not None:
+            self.travel_since_match += float(np.hypot(*(prior[:2] - self._last_prior[:2])))
+        self._last_prior = prior
         pose, ok, reason, score, inl, cov = self.match(pts, prior)
-        integrated = False
+        low_overlap = not ok and reason is not None and reason.endswith("matched the map")
         if ok:
+            gate = min(p.max_correction_jump, p.jump_gate_xy + p.jump_gate_per_m * self.travel_since_match)
+            jump = float(np.hypot(*(pose[:2] - prior[:2])))
+            if jump > gate:
+                ok, reason = False, (f"match {jump:.2f} m from its prior (gate {gate:.2f} m after "
+                                     f"{self.travel_since_match:.1f} m)")
+                pose, cov = prior, np.eye(3)
+        integrated = False
+        at = pose if ok else (prior if (low_overlap and p.map_unmatched_at_prior) else None)
+        if ok:
+            self.travel_since_match = 0.0
+        if at is not None:
             moved = self._last_integrated is None or (
-                np.hypot(*(pose[:2] - self._last_integrated[:2])) > self.params.update_distance
-                or abs(wrap_angle(pose[2] - self._last_integrated[2])) > self.params.update_angle)
+                np.hypot(*(at[:2] - self._last_integrated[:2])) > p.update_distance
+                or abs(wrap_angle(at[2] - self._last_integrated[2])) > p.update_angle)
             if moved:
-                self.grid.integrate(pose, pts)
-                self._last_integrated = pose
+                self.grid.integrate(at, pts)
+                self._last_integrated = at
                 integrated = True
         return MatchResult(pose, ok, reason, score, inl, pts.shape[0], cov, integrated, time.perf_counter() - t0)
 
