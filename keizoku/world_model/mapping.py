@@ -23,8 +23,10 @@ Pipeline, pure functions over numpy arrays with thin stateful wrappers:
    each cell keeps the statistics of its *top surface layer* (a robust max); holes are filled by
    pull-push normalised convolution (the thesis's image-smoothing fill of sparse cells, §4.6.1).
 5. **Planes** (:func:`detect_planes`): iterated, locally sampled RANSAC on a cloud snapshot,
-   refined by least squares and split into connected patches with convex polygons; a function of
-   an immutable snapshot, so it can run in a worker (ch. 6 §2.2).
+   refined by least squares and split into connected patches with convex polygons; the layers a
+   few cm apart that scans placed with pose errors make of one surface are taken with it and
+   near-coincident planes merged (:func:`merge_planes`), so a smeared floor is one floor; a
+   function of an immutable snapshot, so it can run in a worker (ch. 6 §2.2).
 6. **Collision** (:class:`CollisionMap`): a python-fcl ``OcTree`` built on request from a
    snapshot's occupied voxels, with a body-box query that ignores a band above the soles (§4.6.2:
    steps are stepped on, not avoided).
@@ -1582,7 +1584,7 @@ class PlaneParams:
     patch_cell: float = 0.10
     patch_gap: int = 2
     min_count: int = 1
-    merge_distance: float = 0.04
+    merge_distance: float = 0.05
     merge_angle: float = math.radians(3.0)
     seed: int = 0
 
