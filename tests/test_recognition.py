@@ -286,3 +286,37 @@ def test_door_target_is_kept_once_a_hand_holds_at_the_door():
     assert rec.frozen_at == 3.0
     rec.load_state_dict(rec.state_dict())
     assert rec.frozen_at == 3.0 and "door" in rec.tracks
+
+
+def _wheel_on_wall(centre_y: float, n: int, rng: np.random.Generator, wall_x: float = 3.0) -> np.ndarray:
+    """A 0.2 m ring (axis along x) 0.22 m in front of a wall at ``wall_x``, and the wall behind it."""
+    a = rng.uniform(0, 2 * math.pi, n)
+    ring = np.stack([np.full(n, wall_x - 0.22), centre_y + M.VALVE_RADIUS * np.cos(a),
+                     1.05 + M.VALVE_RADIUS * np.sin(a)], axis=1)
+    wy, wz = np.meshgrid(np.arange(centre_y - 1.0, centre_y + 1.0, 0.03), np.arange(0.5, 1.8, 0.03))
+    wall = np.stack([np.full(wy.size, wall_x), wy.ravel(), wz.ravel()], axis=1)
+    return np.concatenate([ring, wall]) + rng.normal(0, 0.002, (n + wy.size, 3))
+
+
+def test_search_region_keeps_the_recogniser_to_where_the_mission_expects_the_target():
+    from keizoku.skills.recognition import SearchRegion
+
+    rng = np.random.default_rng(3)
+    valve, decoy = _wheel_on_wall(0.0, 300, rng), _wheel_on_wall(-3.0, 900, rng)  # the decoy is denser
+    cloud = np.concatenate([valve, decoy])
+    vp = np.array([1.5, -1.5, 1.5])
+    whole = detect_valve(cloud, vp)
+    assert whole is not None and whole.T_valve[1, 3] == pytest.approx(-3.0, abs=0.05)  # whole map: the decoy wins
+    region = SearchRegion((3.2, 0.3), 1.5)
+    T_map_odom = np.eye(4)
+    T_map_odom[:3, 3] = [0.1, 0.2, 0.0]  # the region is in map; the cloud in odom
+    inside = region.select(cloud, T_map_odom)
+    found = detect_valve(inside, vp)
+    assert found is not None and found.T_valve[1, 3] == pytest.approx(0.0, abs=0.03)
+    assert len(inside) < len(cloud)
+    (est,) = recognition_estimators(("valve",), {"valve": ((3.2, 0.3, 1.1), 1.5)})
+    assert isinstance(est, ValveRecogniser) and est.region == region
+    for bad, msg in (({"box": ((0, 0), 1.0)}, "only the cloud"), ({"valve": ((0, 0), -1.0)}, "positive"),
+                     ({"valve": ((0, math.nan), 1.0)}, "finite"), ({"valve": 3.0}, "((x, y), radius)")):
+        with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
+            recognition_estimators(("valve", "box"), bad)

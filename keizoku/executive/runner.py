@@ -235,7 +235,13 @@ class Runner:
             self.add_estimator(MapBuilder())
             from keizoku.skills.recognition import recognition_estimators
 
-            for est in recognition_estimators(self.recognised_targets()):
+            module = self.mission.module
+            regions = getattr(module, "TARGET_REGIONS", None) if module is not None else None
+            try:
+                recognisers = recognition_estimators(self.recognised_targets(), regions)
+            except ValueError as exc:
+                raise RunnerError(f"mission {self.mission.name}: TARGET_REGIONS: {exc}") from None
+            for est in recognisers:
                 self.add_estimator(est)
 
     def recognised_targets(self) -> tuple[str, ...] | None:

@@ -30,6 +30,9 @@ PLACES = {"place_table": (9.4, -1.35, 0.75)}  # where the box may go (centre of 
 PLACE_STANDOFF = 0.55  # m from the place point to the stance, facing it
 VALVE_HINT = (12.0, 0.0, 1.1)  # the valve on the far wall
 VALVE_APPROACH_DISTANCE = 1.5  # m: the first stance goal toward the valve hint
+# Where the recognisers look (keizoku.skills.recognition.SearchRegion): within 1.5 m of the hints
+# (the briefing is good to a few tens of cm; a whole-map search took a wall corner for the valve).
+TARGET_REGIONS = {"door": (DOOR_HINT[:2], 1.5), "valve": (VALVE_HINT[:2], 1.5)}
 
 
 def _seq(name: str, *children: py_trees.behaviour.Behaviour) -> py_trees.composites.Sequence:

@@ -15,6 +15,7 @@ from keizoku.trees import _drc
 SCENE = "drc_indoor"
 MAX_SECONDS = 900.0
 TARGETS = ("door", "box", "valve")  # the recognisers this mission needs
+TARGET_REGIONS = _drc.TARGET_REGIONS  # where the cloud recognisers look
 TASK_ORDER = [("open door", {}), ("carry", {"object": "box", "place": "place_table"}), ("turn valve", {})]
 
 

@@ -12,6 +12,7 @@ from keizoku.trees import _drc
 SCENE = "drc_indoor"
 MAX_SECONDS = 600.0
 TARGETS = ("door", "valve")
+TARGET_REGIONS = _drc.TARGET_REGIONS  # where the cloud recognisers look
 TASK_ORDER = [("open door", {}), ("turn valve", {})]
 
 

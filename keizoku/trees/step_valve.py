@@ -14,6 +14,7 @@ SCENE = "step_valve"
 MAX_SECONDS = 300.0
 TARGETS = ("valve",)
 VALVE_HINT = (4.7, 0.0, 1.1)
+TARGET_REGIONS = {"valve": (VALVE_HINT[:2], 1.5)}  # where the valve recogniser looks
 TASK_ORDER = [("turn valve", {})]
 
 

@@ -26,6 +26,7 @@ from keizoku.skills.recognition.door import DoorDetection, DoorParams, detect_do
 from keizoku.skills.recognition.estimators import (
     BoxRecogniser,
     DoorRecogniser,
+    SearchRegion,
     ValveRecogniser,
     write_targets,
 )
@@ -37,7 +38,8 @@ from keizoku.world_model.estimator import Estimator
 KINDS = ("door", "valve", "box")
 
 
-def recognition_estimators(scene_objects: Iterable[str] | Mapping[str, object] | None = None) -> list[Estimator]:
+def recognition_estimators(scene_objects: Iterable[str] | Mapping[str, object] | None = None,
+                           regions: Mapping[str, object] | None = None) -> list[Estimator]:
     """The recognisers to add to a runner, in a fixed order (door, valve, box).
 
     Args:
@@ -45,21 +47,40 @@ def recognition_estimators(scene_objects: Iterable[str] | Mapping[str, object] |
             mapping whose *keys* are names (``SceneInfo.objects`` is one: only its role names are
             looked at, never a pose). A name selects a recogniser when it is or starts with
             ``door``, ``valve`` or ``box``. None: all three.
+        regions: kind -> where the mission expects it (``SearchRegion`` or ``((x, y), radius)``,
+            map frame, metres; a mission's ``TARGET_REGIONS``): the cloud recognisers (door,
+            valve) search only there. Kinds left out, and the camera's box, search everywhere.
 
     Returns:
         New estimators; each writes its ids into world ``targets``.
+
+    Raises:
+        ValueError: a region of an unknown kind, or one that is not ((x, y), radius > 0).
     """
     if scene_objects is None:
         kinds = set(KINDS)
     else:
         names = list(scene_objects.keys()) if isinstance(scene_objects, Mapping) else list(scene_objects)
         kinds = {k for k in KINDS for n in names if str(n).startswith(k)}
+    parsed = {}
+    for kind, spec in (regions or {}).items():
+        if kind not in ("door", "valve"):
+            raise ValueError(f"no search region for {kind!r}: only the cloud recognisers (door, valve) take one")
+        parsed[kind] = SearchRegion.of(spec)
     make = {"door": DoorRecogniser, "valve": ValveRecogniser, "box": BoxRecogniser}
-    return [make[k]() for k in KINDS if k in kinds]
+    out = []
+    for k in KINDS:
+        if k in kinds:
+            est = make[k]()
+            if k in parsed:
+                est.region = parsed[k]
+            out.append(est)
+    return out
 
 
 __all__ = [
     "KINDS",
+    "SearchRegion",
     "BoxDetection",
     "BoxParams",
     "BoxRecogniser",

@@ -37,6 +37,7 @@ import math
 import threading
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -93,6 +94,47 @@ class _Timing:
         self.seconds: list[float] = []
 
 
+@dataclass(frozen=True)
+class SearchRegion:
+    """Where the mission expects a target: a vertical cylinder in the ``map`` frame.
+
+    The thesis's operator and task description say roughly where the valve and the door are
+    ("the valve on the far wall"); searching the whole accumulated map instead lets a ring-like
+    clutter win: door_valve seed 0 took a wall corner 10 m from the valve for it (r = 0.204 m)
+    and planned a stance into the wall. Only points within ``radius`` of ``centre`` (horizontal
+    distance) are given to the detector.
+    """
+
+    centre: tuple[float, float]  # x, y [m], map frame
+    radius: float  # [m]
+
+    def __post_init__(self):
+        c = tuple(float(v) for v in self.centre)
+        if len(c) != 2 or not all(math.isfinite(v) for v in c):
+            raise ValueError(f"search region centre must be finite (x, y), got {self.centre!r}")
+        if not (math.isfinite(self.radius) and self.radius > 0.0):
+            raise ValueError(f"search region radius must be positive, got {self.radius!r}")
+        object.__setattr__(self, "centre", c)
+        object.__setattr__(self, "radius", float(self.radius))
+
+    @classmethod
+    def of(cls, spec: Any) -> "SearchRegion":
+        """From a ``SearchRegion`` or ``((x, y[, z]), radius)``; a one-line ``ValueError`` otherwise."""
+        if isinstance(spec, SearchRegion):
+            return spec
+        try:
+            centre, radius = spec
+            return cls(tuple(centre)[:2], float(radius))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"a search region is ((x, y), radius) in metres, got {spec!r}: {exc}") from None
+
+    def select(self, points: np.ndarray, T_map_odom: np.ndarray) -> np.ndarray:
+        """The rows of ``points`` (n, 3; odometry frame) inside the region."""
+        c = np.linalg.inv(T_map_odom) @ np.array([*self.centre, 0.0, 1.0])
+        d = np.hypot(points[:, 0] - c[0], points[:, 1] - c[1])
+        return points[d <= self.radius]
+
+
 class _CloudRecogniser(Estimator):
     """Common part of the cloud recognisers: newest map, viewpoint, odom -> map, fusion, write."""
 
@@ -112,6 +154,7 @@ class _CloudRecogniser(Estimator):
         self.timing = _Timing()
         self.last_detection: Any = None
         self.last_error: str | None = None
+        self.region: SearchRegion | None = None  # None: the whole map
 
     def _detect(self, points: np.ndarray,
                 viewpoint: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, str]] | None:
@@ -131,8 +174,11 @@ class _CloudRecogniser(Estimator):
         T_mo = _map_from_odom(world)
         vp = (np.linalg.inv(T_mo) @ base[0])[:3, 3]
         t0 = time.process_time()
+        points = m.points()
+        if self.region is not None:
+            points = self.region.select(np.asarray(points, dtype=float), T_mo)
         try:
-            found = self._detect(m.points(), vp)
+            found = self._detect(points, vp)
         except ValueError as exc:  # bad input: say it once per kind, keep running
             msg = str(exc).splitlines()[0]
             if msg != self.last_error:
