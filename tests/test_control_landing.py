@@ -113,9 +113,11 @@ def test_touchdown_stops_the_swing_foot_where_it_feels_the_floor():
     ticks = _swing_phase_ticks(gait, dt, forces)
     contact = next(i for i, t in enumerate(ticks) if t[2] <= floor)
     held = [t[2] for t in ticks[contact + 1:]]
-    # It stops descending at the contact (within one tick's travel) instead of going 1.5 cm lower.
-    assert min(held) > floor - 0.003
-    assert gait.height_offset["left"] == pytest.approx(floor - (left.z + planned_z), abs=0.003)
+    # It stops descending just past the contact (the press a nominal landing has, within a tick's
+    # travel) instead of going on 1.5 cm lower.
+    press = gait.params.touchdown_press
+    assert min(held) > floor - press - 0.003
+    assert gait.height_offset["left"] == pytest.approx(floor - press - (left.z + planned_z), abs=0.003)
     assert gait.touchdowns and gait.touchdowns[0][0] == "left"
     # The CoM target follows the foot's measured height once it bears the weight (the end of the
     # double support): com_height above where it stands, not above where it was planned.

@@ -60,6 +60,7 @@ class GaitParams:
     # Touchdown adaptation (``GaitGenerator._adapt_heights``).
     adapt_landing: bool = True
     touchdown_force: float = 100.0  # N: the swing foot's sole force that means it reached the floor
+    touchdown_press: float = 0.005  # m: how far past the felt contact the foot target still descends
     touchdown_search_speed: float = 0.15  # m/s: descent below the planned height while not in contact
     max_height_adaptation: float = 0.04  # m: a foot's height from its plan, either way
 
@@ -236,11 +237,15 @@ class GaitGenerator:
         """Touchdown adaptation of the swing foot (cf. the landing control of hrpsys-base's stabiliser).
 
         * Early contact: in the swing's descent, the first tick the sole reads more than
-          ``touchdown_force`` the foot's target stops where it is (``targets``); the measured
-          height, minus the planned one, becomes the foot's ``height_offset`` for the support
-          phase (the CoM height follows it) and the next lift-off (from where the foot stands).
-          Without this the leg keeps extending to the planned height and lifts the body off the
-          other foot: a 1.5 cm early contact tilted the pelvis 15 deg in about a second.
+          ``touchdown_force`` the foot's target stops descending ``touchdown_press`` below where
+          it is (``targets``); that height, minus the planned one, becomes the foot's
+          ``height_offset`` for the support phase (the CoM height follows it) and the next
+          lift-off (from where the foot stands). Without this the leg keeps extending to the
+          planned height and lifts the body off the other foot: a 1.5 cm early contact tilted
+          the pelvis 15 deg in about a second. The press is the preload a nominal landing has
+          (on true footholds contact is felt 1-2 mm above the plan while the servos lag): holding
+          the foot exactly at first contact left the soles unloaded and the 10 m walk ended
+          1-5 cm further from its plan (seeds 0-2).
         * Late contact: if the sole has not touched when the swing ends, the foot keeps descending
           at ``touchdown_search_speed`` during the double support, up to ``max_height_adaptation``.
           The support timing does not wait for it: the LIPM CoM plan cannot be paused without a
@@ -265,7 +270,7 @@ class GaitGenerator:
                 return
             pos, s, down = self._swing(tt, side)
             if s >= down and foot_force[side] > p.touchdown_force:
-                td.latched, td.z_touch = True, float(pos[2])
+                td.latched, td.z_touch = True, max(float(pos[2]) - p.touchdown_press, float(part.landing(side)[2]))
                 self.height_offset[side] = min(lim, max(-lim, td.z_touch - float(part.landing(side)[2])))
                 self.touchdowns.append((side, tt, self.height_offset[side]))
             return
@@ -310,7 +315,7 @@ class GaitGenerator:
             td = self._touchdown
             if td is not None and td.side == flying and abs(td.t_support - part.support_t_start) < 1e-6:
                 if td.latched:
-                    pos[2] = td.z_touch  # on the floor where it was felt
+                    pos[2] = max(pos[2], td.z_touch)  # no lower than just past where it felt the floor
                 elif s < down:
                     pos[2] += td.offset0 * (1.0 - _smooth(s / down))  # from where it stood
             pos[2] += self.height_correction[flying]
@@ -545,7 +550,7 @@ class _Touchdown:
     t_support: float  # start of its single support (identifies the swing across re-plans)
     offset0: float  # the foot's height offset at lift-off
     latched: bool = False
-    z_touch: float = 0.0  # gait-frame sole height where contact was felt
+    z_touch: float = 0.0  # gait-frame sole height target once contact was felt (it goes no lower)
     t_end: float | None = None  # end of its single support
 
 
