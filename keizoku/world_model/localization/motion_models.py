@@ -361,6 +361,19 @@ def identify_velocity_error(stamps: np.ndarray, true_T: np.ndarray, cmd_velocity
 SIM_GAIT = VelocityError(bias=(0.0016, -0.0001, 0.0, 0.0, 0.0, 0.0),
                          sigma=(0.074, 0.091, 0.011, 0.065, 0.034, 0.024))
 
+# The gait's velocity error while it carries the waist onto or off a step (thesis Sec. 4.7.1's
+# step-up/step-down walk; Eq. 4.9's form). Measured in this simulator: step_valve seed 0 (0.13 m
+# step), gait target vs the true base over t = 9.6-12.6 s (up, across and down the step), 0.1 s and
+# 0.25 s windows converted to the 25 ms white-noise equivalent as ``fit_velocity_error`` does; the
+# larger of the two, widened 1.5x as the thesis widened its fits. Raw: x 0.23, y 0.066, z 0.081,
+# roll 0.078, pitch 0.24, yaw 0.13; the flat walking before and after the step, the same way: x
+# 0.054-0.098, y 0.033-0.051, z 0.010-0.016, roll 0.026-0.037, pitch 0.061-0.109, yaw 0.020-0.029.
+# The pelvis pitches by 1.5-3 deg, slips by up to 1.6 deg in yaw and lags or leads the target
+# by up to 0.19 m/s within 0.1-0.2 s of the foot landing on the step's other level, none of which
+# the gait target (no pelvis pitch, no slip) predicts; the flat-walking sigma made the filter
+# 10-30 of its own sigmas sure of a pose the VO and IMU disagreed with (issue 5 follow-up).
+STEP_GAIT = VelocityError(bias=(0.0,) * 6, sigma=(0.35, 0.10, 0.12, 0.12, 0.35, 0.20))
+
 
 # --- the identified parameter file ------------------------------------------------------------
 
@@ -458,9 +471,13 @@ def save_velocity_error(error: VelocityError, path: str | os.PathLike[str] | Non
 
 @dataclass(frozen=True)
 class WalkInput:
-    """Gait-generator target: local base velocity (vx vy vz wx wy wz) [m/s, rad/s]."""
+    """Gait-generator target: local base velocity (vx vy vz wx wy wz) [m/s, rad/s].
+
+    ``stepping``: the gait is carrying the waist onto or off a step (``WalkModel.stepping_error``).
+    """
 
     velocity: np.ndarray
+    stepping: bool = False
 
 
 @dataclass(frozen=True)
@@ -547,11 +564,15 @@ class WalkModel(MotionModel):
 
     error: VelocityError = field(default_factory=lambda: TABLE_4_1_GAIT)
     name: str = "walk"
+    # Eq. 4.9's Sigma while stepping onto or off a step (``WalkInput.stepping``); None: ``error``'s.
+    stepping_error: VelocityError | None = None
 
     def local_velocity(self, u: WalkInput | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         v = np.asarray(u.velocity if isinstance(u, WalkInput) else u, dtype=float)
         if v.shape != (6,):
             raise ValueError(f"a walking input is a (6,) local velocity, got shape {v.shape}")
+        if self.stepping_error is not None and isinstance(u, WalkInput) and u.stepping:
+            return v + self.error.mu, self.stepping_error.cov
         return v + self.error.mu, self.error.cov
 
 

@@ -6,7 +6,8 @@ tick (``period = 0``) it:
 1. integrates the controller's target base velocity (``ControlInput.target_base_velocity``, base
    frame) into the current 25 ms window: the gait generator's motion (the PF's control input);
 2. every 1/40 s carries the PF Gaussian forward with the active locomotion mode's motion model
-   (Eqs. 4.27-4.28) and composes the window onto the gait-only pose;
+   (Eqs. 4.27-4.28) and composes the window onto the gait-only pose; while the gait carries the
+   waist onto or off a step the walking model's sigmas are the stepping ones (``walk_step_error``);
 3. on each camera image: VO (``visual_odometry``) with the camera-to-base transform from the
    measured joints (Eq. 4.1); the VO pose plus its offset is checked against the PF pose (feedback
    triggers of Sec. 4.3.3), fused with it when a trigger fires (Eqs. 4.10-4.14, the new offset kept
@@ -48,7 +49,7 @@ from keizoku.world_model.estimator import ControlInput, Estimator
 from keizoku.world_model.types import PoseEstimate
 from keizoku.world_model.localization.fusion import FeedbackState, apply_offset, feedback_step, predict_feedback
 from keizoku.world_model.localization.motion_models import (
-    CarInput, CarModel, MotionModel, SkateInput, SkateModel, VelocityError, WalkInput, WalkModel,
+    STEP_GAIT, CarInput, CarModel, MotionModel, SkateInput, SkateModel, VelocityError, WalkInput, WalkModel,
     load_velocity_error, matrix_to_pose, pose_to_matrix, quat_xyzw_to_rpy, wrap_pose)
 from keizoku.world_model.localization.particle_filter import (
     N_PARTICLES, RATE_HZ, SIGMA_RP, SIGMA_Z, Observation, ParticleFilter)
@@ -72,11 +73,22 @@ class LocalizationConfig:
     parallel to that axis in horizontal lines about 9 deg apart in elevation per revolution (0.6 m
     apart at 4 m). A 5 cm slab at 2.5 m mostly misses such walls; a band 2.2-2.8 m (above people,
     below the 3 m ceiling) catches them and stays parallel to the origin's x-y plane.
+
+    ``walk_step_error``: the walking model's Eq. 4.9 sigmas while the gait carries the waist onto or
+    off a step (``motion_models.STEP_GAIT``; None: the flat-walking ``walk_error`` throughout). The
+    gait is stepping from a 25 ms window whose commanded waist speed exceeds ``step_vz`` (flat
+    walking's vertical sway stays below 0.07 m/s; a 13 cm step up or down commands 0.15-0.96 m/s)
+    until ``step_hold`` after the last such window (the pelvis settles for 0.3-0.5 s after the
+    landing). The thesis's step-up/step-down walk (Sec. 4.7.1) used one model; a single model wide
+    enough for the step is three to six times too wide on the flat.
     """
 
     n_particles: int = N_PARTICLES
     rate_hz: float = RATE_HZ
     walk_error: VelocityError = field(default_factory=load_velocity_error)  # keizoku/robot/velocity_error.yaml
+    walk_step_error: VelocityError | None = STEP_GAIT
+    step_vz: float = 0.1  # m/s
+    step_hold: float = 0.5  # s
     sigma_z: float = SIGMA_Z
     sigma_roll_pitch: float = SIGMA_RP
     initial_sigma: tuple[float, ...] = (0.01, 0.01, 0.01, 0.005, 0.005, 0.005)
@@ -217,7 +229,8 @@ class LocalizationNode(Estimator):
         # ``stand``: the gait model fed the gait target (zero at rest) without the walking bias, so
         # a standing robot does not creep; its sigmas stay the walk's (conservative).
         self.models: dict[str, MotionModel] = {
-            "walk": WalkModel(c.walk_error), "stand": WalkModel(VelocityError(sigma=c.walk_error.sigma), name="stand"),
+            "walk": WalkModel(c.walk_error, stepping_error=c.walk_step_error),
+            "stand": WalkModel(VelocityError(sigma=c.walk_error.sigma), name="stand"),
             "drive": CarModel(), "skate": SkateModel()}
         self.mode = "walk"
         self._bad_mode: str | None = None
@@ -232,6 +245,7 @@ class LocalizationNode(Estimator):
         self._t = 0.0
         self._next_pf = 0.0
         self._window = _Window()
+        self._stepping_until = -math.inf  # the gait carries the waist onto/off a step until then
         self.gait_T = np.eye(4)
         self.gait_cov = np.zeros((6, 6))
         self.feedback = FeedbackState()  # VO feedback bookkeeping (Sec. 4.3.3)
@@ -337,10 +351,19 @@ class LocalizationNode(Estimator):
         self.mode = mode
         self.pf.set_model(self.models[mode])
 
+    @property
+    def stepping(self) -> bool:
+        """Whether the walking model uses its stepping sigmas (``LocalizationConfig.walk_step_error``)."""
+        return self._t < self._stepping_until
+
     def _input(self):
-        """The active model's input: the window's mean gait velocity, or the skill's input."""
+        """The active model's input: the window's mean gait velocity (flagged while the gait steps
+        onto or off a step), or the skill's input."""
         if self.mode in GAIT_MODES:
-            return WalkInput(self._window.mean_velocity())
+            v = self._window.mean_velocity()
+            if self.mode == "walk" and abs(v[2]) > self.config.step_vz:
+                self._stepping_until = self._t + self.config.step_hold
+            return WalkInput(v, stepping=self.stepping)
         u = self.motion_input
         if isinstance(u, SkateInput):
             return dataclasses.replace(u, time_since_push=u.time_since_push + (self._t - self._input_stamp))
@@ -365,7 +388,6 @@ class LocalizationNode(Estimator):
         self.timing.pf_seconds += time.perf_counter() - t0
 
     def _camera(self, image, frame: SensorFrame, control: ControlInput | None) -> None:
-        c = self.config
         self._pf_step()  # bring the filter to the image time
         T_base_cam = self.kin.transforms(frame.q)[CAMERA_FRAME]
         prior = np.linalg.inv(self._gait_T_at_vo) @ self.gait_T
@@ -374,16 +396,23 @@ class LocalizationNode(Estimator):
                             motion_prior=prior)
         self.vo_result = r
         self.timing.vo_seconds.append(r.seconds)
+        self._vo_update(r, self.vo.keyframe_cov, frame, control)
+
+    def _vo_update(self, r: VOResult, keyframe_cov: np.ndarray, frame: SensorFrame,
+                   control: ControlInput | None) -> None:
+        """One VO frame's feedback (Sec. 4.3.3) and PF update (Eqs. 4.17-4.29), the filter already
+        carried to the frame; ``keyframe_cov`` is the VO chain's keyframe covariance."""
+        c = self.config
         t0 = time.perf_counter()
         vo_mean = vo_cov = None
         if r.ok and r.status != "init":
             # The VO distribution with its feedback offset; fused with the PF pose when a trigger
             # fires (Sec. 4.3.3, Eqs. 4.10-4.14).
-            fb_mean, fb_cov = predict_feedback(self.pf.mean, self.pf.cov, np.zeros(6), image.stamp - self._t)
+            fb_mean, fb_cov = predict_feedback(self.pf.mean, self.pf.cov, np.zeros(6), r.stamp - self._t)
             vo_mean, vo_cov, self.feedback, reason = feedback_step(
-                self.feedback, r.pose, self.vo.keyframe_cov, r.cov_link, fb_mean, fb_cov)
+                self.feedback, r.pose, keyframe_cov, r.cov_link, fb_mean, fb_cov)
             if reason is not None:
-                self.feedbacks.append((image.stamp, reason))
+                self.feedbacks.append((r.stamp, reason))
         obs = Observation(
             vo_mean=vo_mean, vo_cov=vo_cov,
             waist_height=(float(control.target_waist_height) if (control is not None and self.mode in GAIT_MODES)
