@@ -561,3 +561,26 @@ def test_merge_planes_joins_only_near_coincident_overlapping_same_facing_planes(
         assert len(M.merge_planes([floor, other], 0.04, angle)) == 2, other
     # Patches of one RANSAC round (split on purpose) are never merged with each other.
     assert len(M.merge_planes([floor, rect(1, 3, -0.01, 200)], 0.04, angle, groups=[0, 0])) == 2
+
+
+def test_a_snapshot_gives_the_voxels_seen_since_a_time():
+    """A recogniser can ask for what recent scans showed, without older copies of the same wall."""
+    import pickle
+
+    vm = M.VoxelMap(voxel_size=0.025)
+    old_wall = np.stack([np.full(200, 3.13), np.linspace(-1, 1, 200), np.full(200, 1.0)], axis=1)
+    new_wall = old_wall - [0.13, 0.0, 0.0]  # the same wall after a 13 cm localization jump
+    vm.insert(old_wall, stamp=5.0)
+    vm.insert(new_wall, stamp=20.0)
+    vm.insert(new_wall[:50], stamp=28.0)
+    snap = vm.snapshot(30.0)
+    pts = snap.points()
+    n_new = int(np.sum(np.abs(pts[:, 0] - 3.0) < 0.02))
+    assert n_new > 50 and len(pts) == 2 * n_new  # both copies are in the accumulated cloud
+    recent = snap.points_seen_since(30.0 - 10.0)
+    assert len(recent) == n_new and np.allclose(recent[:, 0], 3.0, atol=0.0125)  # only the new one
+    assert 0 < len(snap.points_seen_since(25.0)) < n_new
+    vm.insert(old_wall, stamp=31.0)  # later inserts do not change a snapshot taken before them
+    assert len(snap.points_seen_since(20.0)) == n_new
+    again = pickle.loads(pickle.dumps(snap))
+    assert len(again.points_seen_since(20.0)) == n_new

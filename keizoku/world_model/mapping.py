@@ -947,13 +947,20 @@ class VoxelCloud:
     offset) and caches them.
     """
 
-    def __init__(self, voxel_size: float, keys: np.ndarray, state: np.ndarray, stamp: float):
+    def __init__(self, voxel_size: float, keys: np.ndarray, state: np.ndarray, stamp: float,
+                 seen: np.ndarray | None = None):
         self.voxel_size = float(voxel_size)
         self._keys, self._state = keys, state
         for a in (keys, state):
             a.setflags(write=False)
         self.n = int(keys.size)
         self.stamp = float(stamp)
+        if seen is not None:
+            seen = np.asarray(seen, dtype=np.float32)
+            if seen.shape != (self.n,):
+                raise ValueError(f"seen must have one stamp per voxel ({self.n}), got shape {seen.shape}")
+            seen.setflags(write=False)
+        self._seen = seen
         self._points: np.ndarray | None = None
         self._lock = threading.Lock()
 
@@ -970,6 +977,19 @@ class VoxelCloud:
                 self._points = pts.astype(np.float32)
                 self._points.setflags(write=False)
             return self._points
+
+    def points_seen_since(self, t: float) -> np.ndarray:
+        """(k, 3) centroids of the voxels observed at or after time ``t`` [s].
+
+        What the current pose estimate placed, without what older, differently-wrong estimates
+        placed elsewhere: a localization correction that jumps (a SLAM match through a door)
+        leaves a second copy of a wall behind in the accumulated cloud that a recogniser would fit
+        to. All points when the snapshot has no observation stamps (one loaded from before them).
+        """
+        pts = self.points()
+        if self._seen is None:
+            return pts
+        return pts[self._seen >= np.float32(t)]
 
     def counts(self) -> np.ndarray:
         """(n,) points averaged into each centroid (saturates at ``MapParams.max_count``), read-only."""
@@ -988,10 +1008,10 @@ class VoxelCloud:
 
     def __getstate__(self) -> dict:
         return {"voxel_size": self.voxel_size, "stamp": self.stamp, "keys": np.array(self._keys),
-                "state": np.array(self._state)}
+                "state": np.array(self._state), "seen": None if self._seen is None else np.array(self._seen)}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["voxel_size"], state["keys"], state["state"], state["stamp"])
+        self.__init__(state["voxel_size"], state["keys"], state["state"], state["stamp"], state.get("seen"))
 
 
 class VoxelMap:
@@ -1157,7 +1177,9 @@ class VoxelMap:
         """An immutable view of the cloud now (cheap: views; the next change copies 4 B/voxel)."""
         self._shared = True
         n = self.n
-        return VoxelCloud(self.voxel_size, self.index.keys[:n].view(), self._state[:n].view(), stamp)
+        # the observation stamps change in place on every insert: copied (4 B/voxel), not shared
+        return VoxelCloud(self.voxel_size, self.index.keys[:n].view(), self._state[:n].view(), stamp,
+                          self._seen[:n].copy())
 
     def centroids(self, sl: slice = slice(None)) -> np.ndarray:
         """Decoded centroids of a slot range (float64)."""
@@ -2004,6 +2026,10 @@ class AccumulatedMap:
     def points(self) -> np.ndarray:
         """(n, 3) voxel centroids in the odometry frame (read-only float32)."""
         return self.cloud.points()
+
+    def points_seen_since(self, t: float) -> np.ndarray:
+        """Centroids of the voxels observed at or after ``t`` [s] (``VoxelCloud.points_seen_since``)."""
+        return self.cloud.points_seen_since(t)
 
     def counts(self) -> np.ndarray:
         """(n,) points per voxel (read-only)."""

@@ -144,6 +144,8 @@ class _CloudRecogniser(Estimator):
     #: Detections fused: few, because each runs on the whole accumulated map, so the newest has
     #: seen the most (the early, sparse maps' detections should not hold the estimate back).
     window = 5
+    #: Only voxels observed in the last ``recent_s`` seconds are searched (None: all of them).
+    recent_s: float | None = None
 
     def __init__(self, period: float | None = None):
         if period is not None:
@@ -174,7 +176,7 @@ class _CloudRecogniser(Estimator):
         T_mo = _map_from_odom(world)
         vp = (np.linalg.inv(T_mo) @ base[0])[:3, 3]
         t0 = time.process_time()
-        points = m.points()
+        points = m.points() if self.recent_s is None else m.points_seen_since(m.stamp - self.recent_s)
         if self.region is not None:
             points = self.region.select(np.asarray(points, dtype=float), T_mo)
         try:
@@ -262,6 +264,11 @@ class ValveRecogniser(_CloudRecogniser):
 
     name = "recognise_valve"
     ids = ("valve",)
+    # The valve is recognised from what the last 10 s of scans showed, as the current pose placed
+    # them: door_valve seed 0 reached the valve with the far wall doubled 13 cm apart in the
+    # accumulated cloud (a SLAM correction that jumped going through the door) and the wheel lost
+    # in it; 10 s of the spinning lidar within a few metres cover the wheel densely.
+    recent_s = 10.0
 
     def __init__(self, params: ValveParams | None = None, period: float | None = None):
         super().__init__(period)
