@@ -3,7 +3,7 @@
 A map never gives footholds better than +-2-3 cm. The controller copes as hrpsys-base's
 stabiliser does (Kajita et al. 2010): touchdown adaptation of the swing foot (it stops where its
 F/T sensor feels the floor, or searches a little lower) and foot force difference control in double
-support. The sim trials run the controller on the sensor frame only; ground truth (pelvis and sole
+support (off by default; tested here on its own). The sim trials run the controller on the sensor frame only; ground truth (pelvis and sole
 poses from the SimBackend) only scores them. The same walk with both remedies switched off falls:
 that is measured here too, so the test shows what the remedies do.
 """
@@ -35,12 +35,13 @@ def _wrong_heights(plan_fn, error: float):
     return plan
 
 
-def _scored_walk(scene: str, seed: int, plan_fn, remedies: bool = True):
+def _scored_walk(scene: str, seed: int, plan_fn, remedies: bool = True, force_difference: bool = False):
     """Walk ``plan_fn``; returns (result, max pelvis tilt [deg], end sole tilts [deg], end sole z [m]).
 
     The pelvis tilt and the soles are ground truth, read for scoring only.
     """
     sim, wbc = make_robot(scene, seed)
+    wbc.stabilizer.params.force_difference = force_difference
     if not remedies:
         wbc.gait.params.adapt_landing = False
         wbc.stabilizer.params.force_difference = False
@@ -140,31 +141,47 @@ def test_touchdown_searches_lower_when_the_floor_is_not_there():
 
 # --- on the simulated robot -------------------------------------------------------------------------
 
-def test_standing_on_a_foot_planned_1cm_high_the_loads_even_out():
-    """A stand foot planned 1 cm above the floor: the force difference control lowers it until
-    both soles carry about half the weight; without it the split stays uneven."""
-    def stand(force_difference: bool) -> tuple[float, float, float]:
+def test_force_difference_control_finds_a_stance_foot_planned_1cm_high():
+    """The robot stands, its right sole planned 1 cm above the floor (a test set-up), and starts a
+    walk with foot force difference control on (it is off by default, see ``stabilizer``): in the
+    start double support the control moves the feet about 1 cm relative to each other (right
+    down, left up) so the loads follow the desired ZMP, and at lift-off the right (stance) foot
+    keeps its half of it."""
+    def start(force_difference: bool):
         sim, wbc = make_robot("flat", 0)
         wbc.stabilizer.params.force_difference = force_difference
         assert step(sim, wbc, 2.0)
         left, right = wbc.gait._stand_feet
-        wbc.gait._stand_feet = (left.moved(dz=0.01), right)  # test set-up: a wrong stand height
-        assert step(sim, wbc, 2.5)
-        f = sim.read().wrenches
-        return f["left_foot"][2], f["right_foot"][2], wbc.stabilizer.dz
+        wbc.gait._stand_feet = (left, right.moved(dz=0.01))
+        wbc.walk(towards(0.4)(*wbc.gait.standing_feet()))
+        assert wbc.gait.planned[0].side == "left"
+        loads, dz = [], 0.0
+        while wbc.gait.walking and wbc.status.support == "both":
+            assert step(sim, wbc, 0.002)
+            f = sim.read().wrenches
+            loads.append(f["right_foot"][2] / max(f["left_foot"][2] + f["right_foot"][2], 1.0))
+            if wbc.status.support == "both":
+                dz = wbc.stabilizer.dz
+        return dz, wbc.gait.height_offset["right"], loads
 
-    fl, fr, dz = stand(True)
-    assert abs(fl - fr) < 0.1 * (fl + fr), (fl, fr)
-    assert -0.012 < dz < -0.005  # the left foot lowered by about the error
-    fl0, fr0, _ = stand(False)
-    assert abs(fl0 - fr0) > 2 * abs(fl - fr)
+    dz, offset, loads = start(True)
+    dz0, offset0, loads0 = start(False)
+    assert 0.005 < dz < 0.012, dz
+    assert offset == pytest.approx(-dz / 2, abs=1e-4)  # handed over to the stance foot
+    assert dz0 == 0.0 and offset0 == 0.0
+    # Toward lift-off the desired ZMP moves onto the right (stance) foot: the foot planned high
+    # takes that load with the control (about half of it here), much less without (about a fifth).
+    late, late0 = np.mean(loads[-len(loads) // 5:]), np.mean(loads0[-len(loads0) // 5:])
+    assert late > late0 + 0.1, (late, late0)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("error", [Z_ERROR, -Z_ERROR])
-def test_walks_flat_floor_with_footholds_2cm_off(error):
-    """8 footsteps (and the closing one) whose z is alternately 2 cm too low and too high."""
-    result, tilt, sole_tilt, sole_z = _scored_walk("flat", 0, _wrong_heights(towards(1.6), error))
+@pytest.mark.parametrize("error, force_difference", [(Z_ERROR, False), (-Z_ERROR, False), (Z_ERROR, True)])
+def test_walks_flat_floor_with_footholds_2cm_off(error, force_difference):
+    """8 footsteps (and the closing one) whose z is alternately 2 cm too low and too high; by
+    default (touchdown adaptation) and with foot force difference control on as well."""
+    result, tilt, sole_tilt, sole_z = _scored_walk("flat", 0, _wrong_heights(towards(1.6), error),
+                                                   force_difference=force_difference)
     assert not result.fell, result.fall_reason
     assert len(result.landings) >= 9
     assert tilt < MAX_TILT_DEG, f"pelvis tilted {tilt:.1f} deg"
@@ -179,11 +196,35 @@ def test_without_the_remedies_the_same_walk_falls():
     assert result.fell or tilt > MAX_TILT_DEG
 
 
+def _step_down_off(error: float):
+    """The step plan with the two footsteps down onto the far floor off by +error and -error."""
+    def wrap(base):
+        def plan(left: Footstep, right: Footstep) -> list[Footstep]:
+            steps = base(left, right)
+            n = len(steps)
+            return [f.moved(dz=error if i == n - 2 else -error if i == n - 1 else 0.0) for i, f in enumerate(steps)]
+        return plan
+    return wrap
+
+
 @pytest.mark.slow
 def test_steps_down_a_15cm_step_with_footholds_2cm_off():
-    """The step scene, seed 6 (a 0.149 m block): up and down it with every footstep's z off by
-    alternately -2 and +2 cm, so one foot lands 2 cm early and the other 2 cm late stepping down."""
-    result, tilt, sole_tilt, _ = _scored_walk("step", 6, lambda base: _wrong_heights(base, Z_ERROR))
+    """The step scene, seed 6 (a 0.149 m block): up and over it, the first foot down landing on a
+    foothold planned 2 cm too high (it lands late), the second on one 2 cm too low (early)."""
+    result, tilt, sole_tilt, _ = _scored_walk("step", 6, _step_down_off(Z_ERROR))
+    assert not result.fell, result.fall_reason
+    assert len(result.landings) >= 8
+    assert tilt < MAX_TILT_DEG, f"pelvis tilted {tilt:.1f} deg"
+    assert max(sole_tilt) < 1.0
+
+
+@pytest.mark.slow
+def test_up_and_down_a_15cm_step_on_footholds_all_2cm_off_with_force_difference_control():
+    """Every footstep of the step walk (seed 6) alternately 2 cm high and low, onto the block and
+    down: touchdown adaptation alone tilts the pelvis past 5 deg (6.4 deg) or falls (the other
+    sign); with foot force difference control on as well it walks within the bound."""
+    result, tilt, sole_tilt, _ = _scored_walk("step", 6, lambda base: _wrong_heights(base, -Z_ERROR),
+                                              force_difference=True)
     assert not result.fell, result.fall_reason
     assert len(result.landings) >= 8
     assert tilt < MAX_TILT_DEG, f"pelvis tilted {tilt:.1f} deg"

@@ -200,7 +200,8 @@ class GaitGenerator:
             foot_force: side -> measured vertical sole force [N] (touchdown adaptation; None: off).
             correction: (left, right) sole height corrections [m] from the stabiliser's foot force
                 difference control, added to the feet's targets. At each lift-off they are folded
-                into the feet's height offsets (``folded`` is set: the caller zeroes its own).
+                into the feet's height offsets, and at the walk's end into the standing feet
+                (``folded`` is set: the caller zeroes its own).
         """
         self.folded = False
         if correction is not None:
@@ -231,6 +232,7 @@ class GaitGenerator:
                 self._adapt_heights(dt, foot_force)
             if self.t >= self.trajectory.t_end:
                 self._finish()
+                self.folded = True  # the feet stand where touchdown and the correction put them
         return self.targets()
 
     def _adapt_heights(self, dt: float, foot_force: dict) -> None:
@@ -536,9 +538,11 @@ class GaitGenerator:
         self._pending = None
         self._halting = False
         self._halted = False
-        # Standing: the feet are where touchdown found them.
-        self._stand_feet = tuple(f.moved(dz=self.height_offset[f.side]) for f in self._stand_feet)
+        # Standing: the feet are where touchdown and the force difference correction put them.
+        self._stand_feet = tuple(f.moved(dz=self.height_offset[f.side] + self.height_correction[f.side])
+                                 for f in self._stand_feet)
         self.height_offset = {"left": 0.0, "right": 0.0}
+        self.height_correction = {"left": 0.0, "right": 0.0}
         self._touchdown = None
 
 

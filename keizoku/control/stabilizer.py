@@ -28,7 +28,17 @@ stabiliser closes two loops, in the way of hrpsys-base's (Kajita et al. 2010):
    1 cm high, it drove dz to its clamp and the robot fell within a second.) A foothold a
    centimetre or two off its planned height is otherwise a stiff leg carrying the whole body
    while the other sole hangs. The correction is held in single support and handed over to the
-   gait's per-foot height offsets at each lift-off (``GaitGenerator.step``).
+   gait's per-foot height offsets at each lift-off and at the walk's end (``GaitGenerator.step``).
+   It runs only while walking: standing, the feet are already where the last touchdowns found
+   them, and with hands on a valve rim the desired ZMP does not know the rim's force, so the
+   control tilted the body to even the loads and spoilt the hand's arc (turn_valve, valve scene
+   seed 0, abandoned the wheel after 30 deg: the arc's circle fit 2.8 mm rms against 0.5 mm
+   without it). **It is off by default** (``force_difference``): even while walking only, the
+   same trial still abandoned the wheel (after 238 deg, or 29 deg at 0.8x the gain; seed 1 turned
+   it), while the gait's touchdown adaptation alone walks footholds 2-3 cm off their height
+   (``tests/test_control_landing.py``). Why a sub-millimetre end-of-walk correction spoils a
+   later turn was not found; until it is, turn it on per controller where walking on bad
+   footholds matters more than the valve.
 
 Feeding back the *kinematic* CoM (measured joints) instead was tried first: the commanded motion
 itself is then in the loop with gain k(1 + s/omega) through the servos, which oscillated at once;
@@ -58,7 +68,7 @@ class StabilizerParams:
     force_difference_gain: float = 1.0e-4  # m/(N s): K_fz (about 0.1 m/s for 1000 N of error)
     force_difference_time: float = 1.0  # s: T_fz, the correction's return to the plan
     max_foot_height_difference: float = 0.04  # m: |dz| (each foot +-2 cm)
-    force_difference: bool = True
+    force_difference: bool = False  # off by default: see the module notes (turn_valve seed 0)
     enabled: bool = True
 
 
@@ -128,7 +138,7 @@ class Stabilizer:
         self.dz = 0.0
 
     def update(self, zmp_ref: np.ndarray, dcm_error: np.ndarray, feet: dict, wrenches: dict,
-               dt: float) -> StabilizerOutput:
+               dt: float, walking: bool = True) -> StabilizerOutput:
         """Advance the controller.
 
         Args:
@@ -136,6 +146,7 @@ class Stabilizer:
             dcm_error: (2,) measured DCM displacement the servos did not command.
             feet: side -> 4x4 planned sole pose (gait frame).
             wrenches: ``"left_foot"``/``"right_foot"`` -> measured (6,) wrench in the sole frame.
+            walking: foot force difference control runs only while walking (see the module notes).
         """
         p = self.params
         hl, hw = p.foot_length / 2 - p.zmp_margin, p.foot_width / 2 - p.zmp_margin
@@ -165,7 +176,7 @@ class Stabilizer:
             for s in contact:
                 cx, cy = centers[s]
                 cops[s] = clamp_to_sole((cx + ox, cy + oy), centers[s], yaws[s], hl, hw)
-            if p.enabled and p.force_difference:
+            if p.enabled and p.force_difference and walking:
                 # The desired ZMP at t along right -> left asks the left foot for share t of the load.
                 self.dz = force_difference_step(self.dz, fz["left"], fz["right"], t, p.force_difference_gain,
                                                 p.force_difference_time, dt, p.max_foot_height_difference)

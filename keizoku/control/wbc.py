@@ -350,7 +350,7 @@ class WholeBodyController:
         q_ref = self.robot.state.q[self._qidx].copy()
         if self.state is not ControlState.STARTING:
             st = self.stabilizer.update(self.gait.zmp_reference(), dcm_error, {"left": g.T_left, "right": g.T_right},
-                                        frame.wrenches, self.dt)
+                                        frame.wrenches, self.dt, self.gait.walking)
             for side, (roll, pitch) in st.ankle_offsets.items():
                 i_roll, i_pitch = self._ankle_idx[side]
                 q_ref[i_roll] += roll
