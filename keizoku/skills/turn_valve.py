@@ -101,6 +101,11 @@ MIN_FOLLOW = 0.3  # the wheel turned at least this share of the commanded stroke
 FIT_MAX_RMS = 0.001  # m: a rim-circle fit of the held palm this good refines the wheel centre ...
 FIT_MAX_SHIFT = 0.03  # m: ... if it moves the centre less than this from the recognition
 FIT_MIN_SAMPLES = 5
+# A held palm's arc further than this from a circle means the body gave way under the push; between
+# FIT_MAX_RMS and this the arc is only not good enough to move the centre by (step_valve seed 0: a
+# 30 deg probe stroke carried the rim against 4 N m with a 3.3 mm arc, and the skill gave up on a
+# turn that was happening; a 1 cm wobble at the 0.2 m rim is ~3 deg of count error at worst).
+FIT_GAVE_WAY_RMS = 0.010  # m
 PROBE_STROKE = math.radians(30.0)  # the first stroke's first part, before the axis is fitted
 CROUCH_S = 2.2  # s for the "crouch" posture (CoM down 0.18 m at 0.1 m/s)
 STAND_S = 2.0
@@ -428,7 +433,7 @@ class TurnValveBehaviour(SkillBehaviour):
         refined = self._refine_centre()
         if refined is not None:
             achieved = refined
-        elif self.centre_fits and self.centre_fits[-1]["rms_mm"] > 1000 * FIT_MAX_RMS:
+        elif self.centre_fits and self.centre_fits[-1]["rms_mm"] > 1000 * FIT_GAVE_WAY_RMS:
             # The held palm's path was no circle: the body gave way under the push (a foot slid or
             # rocked), so neither the measured nor the commanded sweep says what the rim did.
             c.release(self.side)
