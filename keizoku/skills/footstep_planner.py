@@ -91,7 +91,10 @@ class PlannerParams:
         step_cost, turn_weight, weight: cost per step [m-equivalent], cost per rad of stance turn
             [m/rad], heuristic inflation (weighted A*).
         goal_xy, goal_yaw: a stance this close to the goal needs no step [m, rad].
-        max_expansions, time_limit: search budget (fail with a reason beyond it).
+        max_expansions, time_limit: search budget (fail with a reason beyond it). The time limit
+            (process seconds) is off by default: a plan that depends on how fast the machine ran
+            would break the stepped executive's bit-for-bit reproducibility; the expansion budget
+            bounds the search instead. A real-time deployment may set one.
         standing_margin: the unknown cells around the current (and remembered) soles taken as
             the ground they stand on extend this far beyond the soles [m]: the robot's own body
             hides about 0.3 m of floor around its feet from its head laser.
@@ -132,7 +135,7 @@ class PlannerParams:
     goal_xy: float = 0.01
     goal_yaw: float = 0.02
     max_expansions: int = 6000
-    time_limit: float = 1.5
+    time_limit: float | None = None
     standing_margin: float = 0.30
     lattice_xy: float = 0.04
     lattice_yaw: float = 2 * math.pi / 48
@@ -893,7 +896,7 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
     expanded = 0
     rejected = {"collision": 0, "foothold": 0, "height change": 0, "swing path": 0}
     while openq:
-        if expanded >= p.max_expansions or time.process_time() - t0 > p.time_limit:
+        if expanded >= p.max_expansions or (p.time_limit is not None and time.process_time() - t0 > p.time_limit):
             return frontier(f"no plan: search gave up after {expanded} expansions "
                             f"({time.process_time() - t0:.2f} s)", expanded)
         _, _, i = heapq.heappop(openq)
