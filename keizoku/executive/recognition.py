@@ -246,6 +246,11 @@ class StopAndRecognise(py_trees.composites.Sequence):
     Args:
         verify: after arriving, recognise again and move again if the stance goal moved.
         attempts: recognitions tried (standing still) before giving up with "not seen".
+
+    With an ``initial_goal`` the robot first walks there (the briefing's coarse place, as the
+    recognise-while-moving approach does), and stops and recognises on arrival: a valve 10 m away
+    behind a door is out of the recognisers' range from where the previous task ended
+    (door_valve seed 0 --style stop: "valve not seen" five times at the door).
     """
 
     is_task = True
@@ -256,7 +261,10 @@ class StopAndRecognise(py_trees.composites.Sequence):
         self.board = ApproachBoard(target, StanceGoal(None))
         planner = planner or StandOff()
         passes = ["", "verify_"] if verify else [""]
-        children: list[py_trees.behaviour.Behaviour] = [StopLocomotion(name=f"{name}/stop", context=context)]
+        children: list[py_trees.behaviour.Behaviour] = []
+        if initial_goal is not None:
+            children.append(locomotion(f"{name}/to_initial_goal", StanceGoal(initial_goal)))
+        children.append(StopLocomotion(name=f"{name}/stop", context=context))
         for p in passes:
             recognise = Recognise(name=f"{name}/{p}recognise", context=context, board=self.board,
                                   recogniser=recogniser, latency=latency)
