@@ -299,3 +299,16 @@ def test_a_goal_stance_in_collision_is_backed_off_along_its_facing():
     assert_walkable(plan.footsteps)
     far = plan_footsteps(LEFT, RIGHT, (1.4, 0.85, math.pi / 2), h, ORIGIN, RES, collides=check, backoff=0.1)
     assert not far.ok and "in collision" in far.reason and "behind it" in far.reason
+
+
+def test_a_goal_stance_on_clutter_is_backed_off_along_its_facing():
+    """At a table's foot the map has clutter (legs, cloth, smear): step back from it, as from a collision."""
+    goal = (1.4, 0.40, math.pi / 2)  # facing +y, the soles around y = 0.40
+    h = terrain([(1.0, 1.8, 0.36, 0.48, 0.04)])  # a 4 cm strip under the goal's soles
+    bad = plan_footsteps(LEFT, RIGHT, goal, h, ORIGIN, RES)
+    assert not bad.ok and "an edge or uneven ground" in bad.reason
+    plan = plan_footsteps(LEFT, RIGHT, goal, h, ORIGIN, RES, backoff=0.25)
+    assert plan.ok and 0.05 <= plan.backed_off <= 0.25, plan.reason
+    x, y, _ = stance_xy(plan.footsteps)
+    assert x == pytest.approx(1.4, abs=0.02) and y == pytest.approx(0.40 - plan.backed_off, abs=0.02)
+    assert_walkable(plan.footsteps)

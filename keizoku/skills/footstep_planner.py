@@ -698,9 +698,9 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
             the reachable known place nearest the goal instead (``_Terrain.frontier_goals``:
             a few tens of cm inside the known area, facing the goal), marked ``partial``; fail
             only when no such place brings the robot ``frontier_progress`` nearer the goal.
-        backoff: a goal stance in collision with the map (a stance planned from a recognised
-            object a few cm too close to the furniture it stands on, or the map's 5 cm cells
-            reaching into the body box) is moved back along its facing, 5 cm at a time up to
+        backoff: a goal stance in collision with the map or on uneven ground (a stance planned
+            from a recognised object a few cm too close to the furniture it stands on, the map's
+            5 cm cells reaching into the body box, clutter at the furniture's foot) is moved back along its facing, 5 cm at a time up to
             this far, to the first stance that is free and on good footholds (``backed_off``);
             0: fail [m].
 
@@ -793,18 +793,9 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
         return done([], False, f"{reason} (and no reachable known ground is "
                                f"{p.frontier_progress:.2f} m nearer the goal)", expanded)
 
-    # The goal stance's footholds and body.
-    gl, gr = goal_feet((gx, gy, gyaw), p.spacing)
-    gok, gz, gwhy = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (gl, gr)]))
-    if not gok.all():
-        what = {1: "unknown (unmapped) terrain", 2: "an edge or uneven ground"}[int(gwhy[~gok][0])]
-        reason = f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is on {what}"
-        return frontier(reason) if int(gwhy[~gok][0]) == 1 else done([], False, reason)
-    goal_z = {"left": float(gz[0]), "right": float(gz[1])}
-    if abs(goal_z["left"] - goal_z["right"]) > p.max_step_height:
-        return done([], False, f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) straddles a height change")
-    if body_hits(gx, gy, gyaw, min(goal_z.values())):
-        reason = f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is in collision with the map"
+    def backed_off(reason: str) -> FootstepPlan:
+        """The goal stance moved back along its facing, 5 cm at a time up to ``backoff``, to the
+        first that is on good footholds and free; or the failure ``reason``."""
         cg, sg = math.cos(gyaw), math.sin(gyaw)
         for d in np.arange(0.05, backoff + 1e-9, 0.05):
             bx, by = gx - d * cg, gy - d * sg
@@ -818,6 +809,23 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
             sub.seconds = time.process_time() - t0
             return sub
         return done([], False, reason + (f" (and up to {backoff:.2f} m behind it)" if backoff > 0 else ""))
+
+    # The goal stance's footholds and body.
+    gl, gr = goal_feet((gx, gy, gyaw), p.spacing)
+    gok, gz, gwhy = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (gl, gr)]))
+    if not gok.all():
+        what = {1: "unknown (unmapped) terrain", 2: "an edge or uneven ground"}[int(gwhy[~gok][0])]
+        reason = f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is on {what}"
+        # Unknown: plan toward it over known ground. Uneven: a stance planned from a recognised
+        # object next to furniture lands on the map's clutter at the furniture's foot (door_carry_valve
+        # seed 0: the box stance 'on an edge or uneven ground' beside the table), so back off as
+        # from a collision.
+        return frontier(reason) if int(gwhy[~gok][0]) == 1 else backed_off(reason)
+    goal_z = {"left": float(gz[0]), "right": float(gz[1])}
+    if abs(goal_z["left"] - goal_z["right"]) > p.max_step_height:
+        return done([], False, f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) straddles a height change")
+    if body_hits(gx, gy, gyaw, min(goal_z.values())):
+        return backed_off(f"no plan: the goal stance ({gx:.2f}, {gy:.2f}) is in collision with the map")
     goal_foot = {"left": Footstep("left", gl.x, gl.y, gyaw, goal_z["left"]),
                  "right": Footstep("right", gr.x, gr.y, gyaw, goal_z["right"])}
     if terrain.height is not None and math.hypot(gx - mx, gy - my) > p.heuristic_cell * 3:

@@ -253,7 +253,7 @@ class WalkBehaviour(SkillBehaviour):
         self.last_plan = plan
         if plan.ok:
             if plan.backed_off and plan.backed_off != self._backoff:
-                self.log.info("%s: the goal stance is in collision with the map: walking to %.2f m behind it",
+                self.log.info("%s: the goal stance is blocked (in collision or on uneven ground): walking to %.2f m behind it",
                               self.name, plan.backed_off)
             self._backoff = plan.backed_off
         self._T_plan = T_go
