@@ -253,7 +253,8 @@ class WalkBehaviour(SkillBehaviour):
         self.last_plan = plan
         if plan.ok:
             if plan.backed_off and plan.backed_off != self._backoff:
-                self.log.info("%s: the goal stance is blocked (in collision or on uneven ground): walking to %.2f m behind it",
+                self.log.info("%s: the goal stance is blocked (collision or uneven ground): walking to %.2f m "
+                              "behind it",
                               self.name, plan.backed_off)
             self._backoff = plan.backed_off
         self._T_plan = T_go
