@@ -36,9 +36,12 @@ stabiliser closes two loops, in the way of hrpsys-base's (Kajita et al. 2010):
    without it). **It is off by default** (``force_difference``): even while walking only, the
    same trial still abandoned the wheel (after 238 deg, or 29 deg at 0.8x the gain; seed 1 turned
    it), while the gait's touchdown adaptation alone walks footholds 2-3 cm off their height
-   (``tests/test_control_landing.py``). Why a sub-millimetre end-of-walk correction spoils a
-   later turn was not found; until it is, turn it on per controller where walking on bad
-   footholds matters more than the valve.
+   (``tests/test_control_landing.py``), except every footstep of a step walk 2 cm off, which
+   needs this as well. Why it spoils a later turn was not found (it also interacts with the
+   touchdown adaptation: with that off it did not); until it is, turn it on per controller where
+   walking on bad footholds matters more than the valve (``keizoku run step_valve --seed 0``
+   with it on walked the step and reached the valve; off, as with neither remedy, it fell at
+   t = 12.6 s).
 
 Feeding back the *kinematic* CoM (measured joints) instead was tried first: the commanded motion
 itself is then in the loop with gain k(1 + s/omega) through the servos, which oscillated at once;
