@@ -22,6 +22,7 @@ Everything here is on the controller's clock and in the gait frame (see ``footst
 
 from __future__ import annotations
 
+import collections
 import math
 import warnings
 from dataclasses import dataclass
@@ -126,7 +127,8 @@ class GaitGenerator:
         self.height_offset = {"left": 0.0, "right": 0.0}
         self.height_correction = {"left": 0.0, "right": 0.0}
         self.folded = False  # this step() moved height_correction into height_offset (a lift-off)
-        self.touchdowns: list[tuple[str, float, float]] = []  # (side, t, height offset) per landing
+        # (side, t, height offset) of the newest landings, for diagnosis (bounded: runs are long)
+        self.touchdowns: collections.deque[tuple[str, float, float]] = collections.deque(maxlen=256)
         self._touchdown: _Touchdown | None = None  # the swing in progress or just ended
 
     # --- commands ------------------------------------------------------------------------------
