@@ -281,8 +281,14 @@ class TurnValveBehaviour(SkillBehaviour):
         return -self._T_valve[:3, 0]
 
     def _measured_angle(self) -> float:
-        p = self.controller.measured_palm_pose(self.side)[:3, 3]
-        return self._tracker.update(angle_about_axis(p, self._centre, self._axis, self._T_valve[:3, 2]))
+        """The held palm's turn about the wheel axis, from its orientation (its fingers' radial
+        direction), not its position about the estimated centre: a grasped palm turns exactly
+        with the rim, while a centre 1-2 cm off reads a 100 deg stroke several degrees wrong and
+        the next grasp misses its grip mark (door_valve seed 0: 108 deg read for ~100, the
+        regrasp closed 4-5 cm and 6 deg from the mark, twice)."""
+        x_palm = self.controller.measured_palm_pose(self.side)[:3, 0]
+        return self._tracker.update(angle_about_axis(self._centre + x_palm, self._centre, self._axis,
+                                                     self._T_valve[:3, 2]))
 
     def _start_alpha(self) -> float:
         lo, hi = STROKE_RANGE[self.side]
