@@ -86,11 +86,11 @@ def carry(ctx: Any, object: str = "box", place: str = "place_table") -> py_trees
     return _seq("carry", pick_box(ctx), place_box(ctx, place))
 
 
-def valve(ctx: Any, hand: str = "right") -> py_trees.behaviour.Behaviour:
-    """Approach the valve recognising it while walking, then turn it one full turn."""
+def valve(ctx: Any, hand: str = "right", hint: tuple[float, float, float] = VALVE_HINT) -> py_trees.behaviour.Behaviour:
+    """Approach the valve (briefed at ``hint``) recognising it while walking, then turn it one full turn."""
     from keizoku.skills.turn_valve import ValveStance
 
-    vx, vy, _ = VALVE_HINT
+    vx, vy, _ = hint
     approach = ctx.approach("approach_valve", target="valve", planner=ValveStance(hand=hand),
                             initial_goal=(vx - VALVE_APPROACH_DISTANCE, vy, 0.0))
     # No gaze (the valve is recognised on the accumulated cloud); with the head turned toward the

@@ -5,8 +5,6 @@ begins, with fused localization against gait-generator odometry alone. Building 
 ``keizoku/trees/_drc.py``.
 """
 
-import py_trees
-
 from keizoku.executive.behaviours import FallGuard
 from keizoku.trees import _drc
 
@@ -19,14 +17,7 @@ TASK_ORDER = [("turn valve", {})]
 
 
 def _valve(context):
-    from keizoku.skills.turn_valve import ValveStance
-
-    approach = context.approach("approach_valve", target="valve", planner=ValveStance(hand="right"),
-                                initial_goal=(VALVE_HINT[0] - 1.5, VALVE_HINT[1], 0.0))
-    # No gaze: the valve is recognised on the lidar's accumulated cloud (with the head turned toward
-    # it the robot fell stepping down, seed 0).
-    turn = context.skill("turn_valve", name="turn_valve", target="valve", turns=1.0, hand="right")
-    return py_trees.composites.Sequence(name="valve", memory=True, children=[approach, turn])
+    return _drc.valve(context, hint=VALVE_HINT)
 
 
 def build_tree(context):

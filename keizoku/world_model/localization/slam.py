@@ -37,6 +37,7 @@ VIRTUAL_SCAN_HEIGHT = 2.5  # m above the odometry origin (Sec. 4.5.2)
 VIRTUAL_SCAN_THICKNESS = 0.05  # m
 VIRTUAL_SCAN_BINS = 1440  # 0.25 deg over 360 deg
 VIRTUAL_SCAN_RANGE = (0.3, 30.0)
+LOW_OVERLAP = "points matched the map"  # the end of a match's reason when too little of the scan fits
 
 
 # --- lidar to points --------------------------------------------------------------------------
@@ -316,7 +317,7 @@ class ScanMatcher2D:
             self.travel_since_match += float(np.hypot(*(prior[:2] - self._last_prior[:2])))
         self._last_prior = prior
         pose, ok, reason, score, inl, cov = self.match(pts, prior)
-        low_overlap = not ok and reason is not None and reason.endswith("matched the map")
+        low_overlap = not ok and reason is not None and reason.endswith(LOW_OVERLAP)
         if ok:
             gate = min(p.max_correction_jump, p.jump_gate_xy + p.jump_gate_per_m * self.travel_since_match)
             jump = float(np.hypot(*(pose[:2] - prior[:2])))
@@ -390,7 +391,7 @@ class ScanMatcher2D:
         pose[2] = float(wrap_angle(pose[2]))
         frac = inl / max(pts.shape[0], 1)
         if inl < min(p.min_points, pts.shape[0]) or frac < p.min_inlier_fraction:
-            return prior, False, f"{inl} of {pts.shape[0]} points matched the map", best_score, inl, np.eye(3)
+            return prior, False, f"{inl} of {pts.shape[0]} {LOW_OVERLAP}", best_score, inl, np.eye(3)
         if np.hypot(*(pose[:2] - prior[:2])) > p.max_correction_jump:
             return prior, False, "match too far from its prior", best_score, inl, np.eye(3)
         sig2 = 0.01 ** 2  # lidar range noise, m^2
