@@ -7,6 +7,7 @@ malformed robot or scene, bad argument), never with a traceback (``KEIZOKU_DEBUG
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -41,10 +42,12 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+@contextlib.contextmanager
 def log_to_stderr(verbose: bool, prefix: str = "keizoku"):
     """Records flow at INFO (a recording keeps them); the terminal shows warnings, or INFO with -v.
 
-    Returns the handler added to the root logger (remove it when the command ends)."""
+    A context manager: the handler leaves the root logger however the command ends (a command that
+    fails in set-up must not leave a handler on a stream that is closed later, e.g. by pytest)."""
     import logging
 
     handler = logging.StreamHandler(sys.stderr)
@@ -52,7 +55,10 @@ def log_to_stderr(verbose: bool, prefix: str = "keizoku"):
     handler.setFormatter(logging.Formatter(f"{prefix}: %(levelname)s %(name)s: %(message)s"))
     logging.getLogger().addHandler(handler)
     logging.getLogger("keizoku").setLevel(logging.INFO)
-    return handler
+    try:
+        yield handler
+    finally:
+        logging.getLogger().removeHandler(handler)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -107,12 +113,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import logging
+    with log_to_stderr(args.verbose):
+        return _run(args)
 
+
+def _run(args: argparse.Namespace) -> int:
     from keizoku.executive.progress import ProgressLine
     from keizoku.executive.runner import Runner
 
-    handler = log_to_stderr(args.verbose)
     runner = Runner(args.mission, scene=args.scene, seed=args.seed, style=args.style, realtime=args.realtime,
                     record=args.record, resume=args.resume, sensors=not args.no_sensors,
                     checkpoint=args.checkpoint, checkpoint_period=args.checkpoint_period,
@@ -129,7 +137,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
         runner.close()
-        logging.getLogger().removeHandler(handler)
     if args.summary:
         summary.write(args.summary)
     print(summary.line() + (f"; recording {args.record}" if args.record else ""))

@@ -479,9 +479,14 @@ def test_cli_refuses_a_bad_tree_in_one_line(tmp_path, capsys):
 
 
 def test_cli_resume_without_checkpoints_is_one_line(capsys, tmp_path):
+    import logging
+
+    handlers = list(logging.getLogger().handlers)
     assert main(["run", "walk_to_goal", "--resume", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "no checkpoint in" in err
+    # a command that fails in set-up leaves no log handler behind on this test's (soon closed) stderr
+    assert logging.getLogger().handlers == handlers
 
 
 def test_bench_executive_shape():

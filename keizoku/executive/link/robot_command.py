@@ -31,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from keizoku.cli import log_to_stderr
+
+    with log_to_stderr(args.verbose, "keizoku robot"):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     import time
 
     from keizoku.executive.link.channel import Broadband
@@ -40,9 +47,6 @@ def run(args: argparse.Namespace) -> int:
     from keizoku.executive.runner import Runner
     from keizoku.executive.teleop.supervisor import Supervisor
 
-    from keizoku.cli import log_to_stderr
-
-    log_to_stderr(args.verbose, "keizoku robot")
     key = load_key(args.key_file)
     mission = load_mission(args.mission)
     sup = Supervisor(mission, autonomy=args.autonomy)
