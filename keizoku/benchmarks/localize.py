@@ -354,7 +354,7 @@ def bench_localize(distance: float = 40.0, seed: int = 0, record: str | None = N
         "wall_seconds": res.wall_seconds,
         "fell": res.fell,
         "vo_frames": res.vo_status,
-        "vo_feedbacks": len(node.feedbacks),
+        "vo_feedbacks": node.feedback_count,
         "slam_matches": int(node.matcher.updates),
         "n_particles": node.config.n_particles,
         "seed": seed,

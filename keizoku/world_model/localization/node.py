@@ -33,6 +33,7 @@ and pitch from the IMU. Ground truth is never read.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
@@ -250,7 +251,10 @@ class LocalizationNode(Estimator):
         self.gait_cov = np.zeros((6, 6))
         self.feedback = FeedbackState()  # VO feedback bookkeeping (Sec. 4.3.3)
         self.vo_result: VOResult | None = None
-        self.feedbacks: list[tuple[float, str]] = []
+        # (stamp, reason) of the newest VO feedbacks (a log for tests and reports; bounded, as a
+        # mission may run for hours) and how many fired in all.
+        self.feedbacks: collections.deque[tuple[float, str]] = collections.deque(maxlen=256)
+        self.feedback_count = 0
         self._gait_T_at_vo = np.eye(4)
         # SLAM state
         self.T_map_odom2 = np.zeros(3)  # (x, y, yaw): map <- odometry origin
@@ -413,6 +417,7 @@ class LocalizationNode(Estimator):
                 self.feedback, r.pose, keyframe_cov, r.cov_link, fb_mean, fb_cov)
             if reason is not None:
                 self.feedbacks.append((r.stamp, reason))
+                self.feedback_count += 1
         obs = Observation(
             vo_mean=vo_mean, vo_cov=vo_cov,
             waist_height=(float(control.target_waist_height) if (control is not None and self.mode in GAIT_MODES)
