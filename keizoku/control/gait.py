@@ -23,6 +23,7 @@ Everything here is on the controller's clock and in the gait frame (see ``footst
 from __future__ import annotations
 
 import collections
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -94,10 +95,20 @@ class GaitTargets:
     T_left: np.ndarray  # 4x4 sole pose
     T_right: np.ndarray
     com: np.ndarray  # (3,)
-    com_velocity: np.ndarray  # (3,)
+    _com_velocity: object  # (3,) array, or a function giving it (``com_velocity``)
     trunk_rotation: np.ndarray  # 3x3
     support: str  # "left" | "right" | "both"
     walking: bool
+
+    @property
+    def com_velocity(self) -> np.ndarray:
+        """(3,) planned CoM velocity, evaluated when first read (a PlaCo evaluation costs ~10 us a
+        tick, and the controller's tick does not read it)."""
+        v = self._com_velocity
+        if callable(v):
+            v = np.array(v())
+            object.__setattr__(self, "_com_velocity", v)
+        return v
 
 
 class GaitGenerator:
@@ -118,6 +129,7 @@ class GaitGenerator:
         self._swing_start: dict[str, tuple[float, np.ndarray]] = {}
         self._part_cache: tuple | None = None  # (trajectory, part t_start, _Part, t asked)
         self._key_cache: tuple | None = None  # (trajectory, t, support key) of the last step
+        self._com_plan: tuple | None = None  # (trajectory, t, planned CoM) of the last targets()
         self._stand_feet = (Footstep.from_matrix("left", robot.get_T_world_left()),
                             Footstep.from_matrix("right", robot.get_T_world_right()))
         self.planned: list[Footstep] = []  # not yet landed, the one in flight first
@@ -302,7 +314,9 @@ class GaitGenerator:
         tr = self.trajectory
         tt = min(self.t, tr.t_end)
         part = self._part(tt)
-        com = np.array(tr.get_p_world_CoM(tt))
+        p_com = tr.get_p_world_CoM(tt)
+        self._com_plan = (tr, tt, p_com)  # for zmp_reference() at the same instant
+        com = np.array(p_com)
         # The CoM height follows the support feet's heights as measured by touchdown (and the
         # force-difference correction), blended over the part as the planned heights are.
         a = _smooth((tt - part.t_start) / max(part.t_end - part.t_start, 1e-6))
@@ -324,7 +338,7 @@ class GaitGenerator:
                     pos[2] += td.offset0 * (1.0 - _smooth(s / down))  # from where it stood
             pos[2] += self.height_correction[flying]
             feet[flying][:3, 3] = pos
-        return GaitTargets(feet["left"], feet["right"], com, np.array(tr.get_v_world_CoM(tt)),
+        return GaitTargets(feet["left"], feet["right"], com, functools.partial(tr.get_v_world_CoM, tt),
                            np.array(tr.get_R_world_trunk(tt)), support, True)
 
     def _swing_position(self, t: float, side: str) -> np.ndarray:
@@ -382,8 +396,15 @@ class GaitGenerator:
         if self.trajectory is None:
             left, right = self._stand_feet
             return np.array([(left.x + right.x) / 2, (left.y + right.y) / 2])
-        tt = min(self.t, self.trajectory.t_end)
-        return np.array(self.trajectory.get_p_world_ZMP(tt, self.omega))
+        tr = self.trajectory
+        tt = min(self.t, tr.t_end)
+        # PlaCo's get_p_world_ZMP(tt, omega) is CoM - (1 / omega^2) * CoM acceleration (x, y), with
+        # the CoM evaluated again; the same arithmetic here reuses the CoM targets() just read.
+        c = self._com_plan
+        p = (c[2] if c is not None and c[0] is tr and c[1] == tt else tr.get_p_world_CoM(tt)).tolist()
+        a = tr.get_a_world_CoM(tt).tolist()
+        k = 1 / self.omega ** 2
+        return np.array([p[0] - k * a[0], p[1] - k * a[1]])
 
     def remaining_footsteps(self) -> list[Footstep]:
         """Footsteps not yet landed, the one in flight first."""

@@ -50,6 +50,7 @@ class StateEstimator:
         self._qidx = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in JOINT_NAMES])
         self._vidx = np.array([self.model.joints[self.model.getJointId(n)].idx_v for n in JOINT_NAMES])
         self._foot = {s: self.model.getFrameId(f"{s}_foot") for s in ("left", "right")}
+        self._wrench_key = {s: f"{s}_foot" for s in ("left", "right")}
         self._imu = self.model.getFrameId("imu_link")
         self.omega = omega
         self.cutoff = velocity_cutoff_hz
@@ -74,23 +75,24 @@ class StateEstimator:
         q[self._qidx] = q_joints
         v[self._vidx] = dq_joints  # the base entries stay zero: velocities relative to the pelvis
         pin.forwardKinematics(m, d, q, v)
-        pin.updateFramePlacements(m, d)
-        pin.centerOfMass(m, d, pin.KinematicLevel.VELOCITY, False)
-        cx, cy, cz = d.com[0].tolist()
+        pin.updateFramePlacements(m, d)  # every frame: others read the palms' (wbc.measured_palm_pose)
+        # Values read through the fewest binding round trips (each costs more than the numbers):
+        # centerOfMass returns the CoM, updateFramePlacement a sole's placement (recomputed, the
+        # same product), ``homogeneous`` its rotation and translation in one conversion.
+        cx, cy, cz = pin.centerOfMass(m, d, pin.KinematicLevel.VELOCITY, False).tolist()
         vcx, vcy, vcz = d.vcom[0].tolist()
-        R_tilt_np = d.oMi[1].rotation
-        Rt = R_tilt_np.tolist()
+        Rt = d.oMi[1].rotation.tolist()
         gx, gy, gz = gyro.tolist() if isinstance(gyro, np.ndarray) else (float(x) for x in gyro)
         # The gyro measures the pelvis rate in its own frame; the FK frame is the pelvis tilted.
-        wx = Rt[0][0] * gx + Rt[0][1] * gy + Rt[0][2] * gz
-        wy = Rt[1][0] * gx + Rt[1][1] * gy + Rt[1][2] * gz
-        wz = Rt[2][0] * gx + Rt[2][1] * gy + Rt[2][2] * gz
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rt
+        wx = r00 * gx + r01 * gy + r02 * gz
+        wy = r10 * gx + r11 * gy + r12 * gz
+        wz = r20 * gx + r21 * gy + r22 * gz
         per_side = []
         for side, T_plan in (("left", T_left_plan), ("right", T_right_plan)):
             fid = self._foot[side]
-            oMf = d.oMf[fid]
-            Rf = oMf.rotation.tolist()
-            px, py, pz = oMf.translation.tolist()
+            Rf = pin.updateFramePlacement(m, d, fid).homogeneous.tolist()  # Rf[i][j], i, j < 3: rotation
+            px, py, pz = Rf[0][3], Rf[1][3], Rf[2][3]
             fvx, fvy, fvz = pin.getFrameVelocity(m, d, fid, LWA).linear.tolist()
             (t00, t01, t02, tx), (t10, t11, t12, ty), (_, _, _, tz) = T_plan[:3].tolist()
             # Yaw that puts this foot at its planned yaw; then translate it onto its plan.
@@ -105,7 +107,7 @@ class StateEstimator:
             vel_s = (c * ux - s_ * uy, s_ * ux + c * uy, uz)
             # The sole's wrench in the world (sole frame Rz @ Rf), and its CoP on the sole plane
             # (where the horizontal moment about the sole point vanishes).
-            f0, f1, f2, m0, m1, m2 = wrenches[f"{side}_foot"].tolist()
+            f0, f1, f2, m0, m1, m2 = wrenches[self._wrench_key[side]].tolist()
             fz = Rf[2][0] * f0 + Rf[2][1] * f1 + Rf[2][2] * f2
             if fz < 1e-6:
                 zmp_s, fz = (tx, ty), 0.0
@@ -119,25 +121,27 @@ class StateEstimator:
         total = fl + fr
         wl = fl / total if total > CONTACT_FORCE else 0.5
         wr = 1.0 - wl
-        com = [wl * a + wr * b for a, b in zip(com_l, com_r)]
-        vel = [wl * a + wr * b for a, b in zip(vel_l, vel_r)]
+        com = [wl * com_l[0] + wr * com_r[0], wl * com_l[1] + wr * com_r[1], wl * com_l[2] + wr * com_r[2]]
+        vel = [wl * vel_l[0] + wr * vel_r[0], wl * vel_l[1] + wr * vel_r[1], wl * vel_l[2] + wr * vel_r[2]]
         yaw_b = math.atan2(wl * math.sin(yaw_l) + wr * math.sin(yaw_r), wl * math.cos(yaw_l) + wr * math.cos(yaw_r))
         cb, sb = math.cos(yaw_b), math.sin(yaw_b)
-        R_base = [[cb * Rt[0][j] - sb * Rt[1][j] for j in range(3)],
-                  [sb * Rt[0][j] + cb * Rt[1][j] for j in range(3)], list(Rt[2])]
+        R_base = [[cb * r00 - sb * r10, cb * r01 - sb * r11, cb * r02 - sb * r12],
+                  [sb * r00 + cb * r10, sb * r01 + cb * r11, sb * r02 + cb * r12], [r20, r21, r22]]
         if total > CONTACT_FORCE:
             zmp = (wl * zmp_l[0] + wr * zmp_r[0], wl * zmp_l[1] + wr * zmp_r[1])
         else:
             zmp = (com[0], com[1])
         a = dt / (dt + 1.0 / (2 * math.pi * self.cutoff))
+        b = 1 - a
         if self._vel is None:
             self._vel = vel
         else:
-            self._vel = [(1 - a) * p + a * n for p, n in zip(self._vel, vel)]
+            p0, p1, p2 = self._vel
+            self._vel = [b * p0 + a * vel[0], b * p1 + a * vel[1], b * p2 + a * vel[2]]
         vf = self._vel
         dcm = (com[0] + vf[0] / self.omega, com[1] + vf[1] / self.omega)
         contact = {"left": fl > CONTACT_FORCE, "right": fr > CONTACT_FORCE}
-        tilt = math.acos(max(-1.0, min(1.0, Rt[2][2])))
+        tilt = math.acos(max(-1.0, min(1.0, r22)))
         # The part of the DCM the joint servos do not command: the whole body rotating about the
         # support (feet rolling on an edge, ankle and contact compliance), seen by the IMU as tilt
         # relative to the commanded model's pelvis tilt, acting on the CoM's lever about the feet.
@@ -147,16 +151,14 @@ class StateEstimator:
         # Both tilts have their yaw removed, so their difference is about the robot's heading
         # axes: turn it into the gait frame, where the lever r lives. R_err = R_tilt @ M.T with
         # M = tilt_only(R_model_base); only its off-diagonal terms are needed.
-        Rm = R_model_base.tolist()
-        ym = -math.atan2(Rm[1][0], Rm[0][0])
+        (n00, n01, n02), (n10, n11, n12), (m20, m21, m22) = R_model_base.tolist()
+        ym = -math.atan2(n10, n00)
         cm, sm = math.cos(ym), math.sin(ym)
-        M = ([cm * Rm[0][j] - sm * Rm[1][j] for j in range(3)],
-             [sm * Rm[0][j] + cm * Rm[1][j] for j in range(3)], Rm[2])
-
-        def err(i: int, j: int) -> float:
-            return Rt[i][0] * M[j][0] + Rt[i][1] * M[j][1] + Rt[i][2] * M[j][2]
-
-        ex, ey = 0.5 * (err(2, 1) - err(1, 2)), 0.5 * (err(0, 2) - err(2, 0))
+        m00, m01, m02 = cm * n00 - sm * n10, cm * n01 - sm * n11, cm * n02 - sm * n12
+        m10, m11, m12 = sm * n00 + cm * n10, sm * n01 + cm * n11, sm * n02 + cm * n12
+        # err(i, j) = Rt[i] . M[j]
+        ex = 0.5 * ((r20 * m10 + r21 * m11 + r22 * m12) - (r10 * m20 + r11 * m21 + r12 * m22))
+        ey = 0.5 * ((r00 * m20 + r01 * m21 + r02 * m22) - (r20 * m00 + r21 * m01 + r22 * m02))
         th0, th1 = cb * ex - sb * ey, sb * ex + cb * ey  # theta = Rz_base @ (ex, ey, 0)
         # w_world = R_base @ gyro; e_pos = theta x r; e_vel = (w_world_x, w_world_y, 0) x r
         wwx = R_base[0][0] * gx + R_base[0][1] * gy + R_base[0][2] * gz
@@ -166,7 +168,8 @@ class StateEstimator:
         if self._evel is None:
             self._evel = e_vel
         else:
-            self._evel = tuple((1 - a) * p + a * n for p, n in zip(self._evel, e_vel))
+            p0, p1, p2 = self._evel
+            self._evel = (b * p0 + a * e_vel[0], b * p1 + a * e_vel[1], b * p2 + a * e_vel[2])
         ev = self._evel
         dcm_error = (e_pos[0] + ev[0] / self.omega, e_pos[1] + ev[1] / self.omega)
         return MeasuredState(np.array(com), np.array(vf), np.array(dcm), np.array(zmp), {"left": fl, "right": fr},

@@ -419,14 +419,17 @@ class WholeBodyController:
         # Base velocity of the commanded model, in the base frame (the gait's target velocity):
         # v = R^T (p - p_prev) / dt, w = vee(dR - dR^T) / (2 dt) with dR = R_prev^T R (in floats:
         # a dozen numpy calls on 3x3 arrays cost more than the arithmetic).
-        dp = [R[k][3] - P[k][3] for k in range(3)]
-        v = [(R[0][j] * dp[0] + R[1][j] * dp[1] + R[2][j] * dp[2]) / self.dt for j in range(3)]
-
-        def dR(i: int, j: int) -> float:
-            return P[0][i] * R[0][j] + P[1][i] * R[1][j] + P[2][i] * R[2][j]
-
-        w = [(dR(2, 1) - dR(1, 2)) / (2 * self.dt), (dR(0, 2) - dR(2, 0)) / (2 * self.dt),
-             (dR(1, 0) - dR(0, 1)) / (2 * self.dt)]
+        (r00, r01, r02, r03), (r10, r11, r12, r13), (r20, r21, r22, r23) = R
+        (p00, p01, p02, p03), (p10, p11, p12, p13), (p20, p21, p22, p23) = P
+        dt = self.dt
+        d0, d1, d2 = r03 - p03, r13 - p13, r23 - p23
+        v = [(r00 * d0 + r10 * d1 + r20 * d2) / dt, (r01 * d0 + r11 * d1 + r21 * d2) / dt,
+             (r02 * d0 + r12 * d1 + r22 * d2) / dt]
+        # dR(i, j) = sum_k P[k][i] R[k][j], written out (a closure call per term costs more)
+        dt2 = 2 * dt
+        w = [((p02 * r01 + p12 * r11 + p22 * r21) - (p01 * r02 + p11 * r12 + p21 * r22)) / dt2,
+             ((p00 * r02 + p10 * r12 + p20 * r22) - (p02 * r00 + p12 * r10 + p22 * r20)) / dt2,
+             ((p01 * r00 + p11 * r10 + p21 * r20) - (p00 * r01 + p10 * r11 + p20 * r21)) / dt2]
         self._prev_base = T
         self.status = ControlStatus(
             stamp=now, state=self.state, fall_reason=self.fall_reason,

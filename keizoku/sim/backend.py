@@ -32,9 +32,21 @@ from keizoku.sim.scenes import build_scene  # noqa: E402
 from keizoku.sim.thermal_plant import ThermalPlant  # noqa: E402
 
 CONTROL_DT = 0.002
+_SUBSTEPS = int(round(CONTROL_DT / PHYSICS_DT))
 THERMAL_DECIMATION = 10  # thermal plant at 50 Hz
 GRASP_DISTANCE = 0.02  # m: palm within this of a grasp frame ...
 GRASP_ANGLE = math.radians(10.0)  # ... and within this rotation of it, or the grasp fails
+
+
+_UNSET = object()
+_NEG_WRENCH_LIMITS = -S.WRENCH_LIMITS
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as a slice when it is a contiguous increasing range, else ``idx`` itself."""
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
 
 
 @dataclass(frozen=True)
@@ -105,6 +117,11 @@ class SimBackend(RobotIO):
         self._accel_adr = np.arange(adr["imu_accel"], adr["imu_accel"] + 3)
         self._ft_adr = np.concatenate([np.r_[adr[f"{s}_force"]:adr[f"{s}_force"] + 3,
                                              adr[f"{s}_torque"]:adr[f"{s}_torque"] + 3] for s in FT_SENSORS])
+        # Contiguous address ranges (the usual case) as slices: a slice reads a view, an index
+        # array gathers a copy; both give the same values.
+        self._qsel, self._vsel, self._asel = _as_slice(self._qadr), _as_slice(self._vadr), _as_slice(self._act)
+        self._gyro_sel, self._accel_sel = _as_slice(self._gyro_adr), _as_slice(self._accel_adr)
+        self._ft_sel = _as_slice(self._ft_adr)
         self._imu_body = m.body("imu_link").id
         self._lidar_site = m.site("head_lidar").id
         self._palm_site = {h: m.site(f"{h}_palm").id for h in HANDS}
@@ -126,10 +143,15 @@ class SimBackend(RobotIO):
         self._thermal_ticks = 0
         self.imu_model = S.ImuModel(self.noise, self.rng, rate_hz=1.0 / CONTROL_DT)
         self._wrench_sigma = S.wrench_sigma(self.noise)
+        self._lo_tol, self._hi_tol = self._lower - 1e-6, self._upper + 1e-6  # validate_command's tolerance
+        self._limit_applied: object = _UNSET  # the torque limit written to the actuators last
+        self._hand_key: tuple | None = None
+        self._hand_state: dict[str, str] = {}
         self._image_noise = S.NoiseBank(self.rng, CAMERA_HEIGHT * CAMERA_WIDTH * 3)
         self._depth_noise = S.NoiseBank(self.rng, CAMERA_HEIGHT * CAMERA_WIDTH)
         self.lidar_enabled, self.camera_enabled = lidar, camera
         self._beam_angles = S.lidar_beam_angles()
+        self._beam_trig = (np.cos(self._beam_angles), np.sin(self._beam_angles))
         self._ray_geomid = np.zeros(S.LIDAR_BEAMS, dtype=np.int32)
         self._ray_dist = np.zeros(S.LIDAR_BEAMS)
         self._next_scan = S.LIDAR_SCAN_PERIOD
@@ -167,23 +189,32 @@ class SimBackend(RobotIO):
         return self._frame
 
     def write(self, command: JointCommand) -> None:
-        try:
-            validate_command(command, self._lower, self._upper, self._names, self._hw_limit)
-        except CommandRejected:
-            self.commands_rejected += 1
-            raise
-        self._ctrl = np.clip(np.asarray(command.q_ref, dtype=float), self._lower, self._upper)
-        limit = self._hw_limit if command.torque_limit is None else np.minimum(command.torque_limit, self._hw_limit)
-        self.model.actuator_forcerange[self._act, 0] = -limit
-        self.model.actuator_forcerange[self._act, 1] = limit
+        q = np.asarray(command.q_ref, dtype=float)
+        # The common command (finite, in range, no torque limit, known hands) passes this one
+        # check; anything else goes through validate_command, which names the problem.
+        if not (q.shape == self._lower.shape and command.torque_limit is None
+                and bool(((q >= self._lo_tol) & (q <= self._hi_tol)).all())  # False for NaN
+                and all(h in HANDS for h in command.hand_close)):
+            try:
+                validate_command(command, self._lower, self._upper, self._names, self._hw_limit)
+            except CommandRejected:
+                self.commands_rejected += 1
+                raise
+        self._ctrl = np.minimum(np.maximum(q, self._lower), self._upper)  # np.clip's wrappers cost more
+        # The actuators' force range changes only with the torque limit: written when it does.
+        if command.torque_limit is not None or self._limit_applied is not None:
+            limit = self._hw_limit if command.torque_limit is None else np.minimum(command.torque_limit, self._hw_limit)
+            self.model.actuator_forcerange[self._act, 0] = -limit
+            self.model.actuator_forcerange[self._act, 1] = limit
+            self._limit_applied = None if command.torque_limit is None else limit
         for hand, close in command.hand_close.items():
             self._set_hand(hand, bool(close))
 
     def tick(self) -> None:
         m, d = self.model, self.data
         t0 = time.perf_counter()
-        for _ in range(int(round(CONTROL_DT / PHYSICS_DT))):
-            d.ctrl[self._act] = self._ctrl if self._brake_q is None else np.where(self._servo_on, self._brake_q, self._ctrl)
+        for _ in range(_SUBSTEPS):
+            d.ctrl[self._asel] = self._ctrl if self._brake_q is None else np.where(self._servo_on, self._brake_q, self._ctrl)
             mujoco.mj_step(m, d)
             for mech in self.scene.mechanisms:
                 mech(m, d)
@@ -246,24 +277,27 @@ class SimBackend(RobotIO):
         # One draw per tick for all proprioceptive white noise: encoders, velocities, torques,
         # wrenches, thermistors (in that order).
         w = self.rng.standard_normal(4 * nj + 24)
-        q = d.qpos[self._qadr] + n.encoder_sigma * w[:nj]
-        dq = d.qvel[self._vadr] + n.velocity_sigma * w[nj:2 * nj]
-        tau = d.actuator_force[self._act] + n.torque_sigma * w[2 * nj:3 * nj]
+        q = d.qpos[self._qsel] + n.encoder_sigma * w[:nj]
+        dq = d.qvel[self._vsel] + n.velocity_sigma * w[nj:2 * nj]
+        tau = d.actuator_force[self._asel] + n.torque_sigma * w[2 * nj:3 * nj]
         thermistor = self.thermal.housing_temperature + n.thermistor_sigma * w[3 * nj:4 * nj]
-        qw = d.xquat[self._imu_body]
+        qw, qx, qy, qz = d.xquat[self._imu_body].tolist()
         sd = d.sensordata
-        gyro, acc, quat = self.imu_model.measure(sd[self._gyro_adr], sd[self._accel_adr],
-                                                 (qw[1], qw[2], qw[3], qw[0]), CONTROL_DT)
+        gyro, acc, quat = self.imu_model.measure(sd[self._gyro_sel], sd[self._accel_sel], (qx, qy, qz, qw), CONTROL_DT)
         # MuJoCo's force/torque sensors give what the child exerts on the parent; a real F/T
         # sensor under the sole reports the environment's push on the robot: flip the sign.
-        raw = -sd[self._ft_adr].reshape(4, 6)
-        wr = np.clip(raw + self._wrench_sigma * w[4 * nj:].reshape(4, 6), -S.WRENCH_LIMITS, S.WRENCH_LIMITS)
-        hand_state = {h: ("holding" if self._holding[h] else "closed" if self._hand_closed[h] else "open")
-                      for h in HANDS}
+        raw = -sd[self._ft_sel].reshape(4, 6)
+        wr = np.minimum(np.maximum(raw + self._wrench_sigma * w[4 * nj:].reshape(4, 6), _NEG_WRENCH_LIMITS),
+                        S.WRENCH_LIMITS)  # np.clip's wrappers cost more
+        key = (self._holding["left"], self._holding["right"], self._hand_closed["left"], self._hand_closed["right"])
+        if key != self._hand_key:  # the hands' report changes only when a hand closes, opens or grasps
+            self._hand_key = key
+            self._hand_state = {h: ("holding" if self._holding[h] else "closed" if self._hand_closed[h] else "open")
+                                for h in HANDS}
         frame = SensorFrame(
             stamp=float(d.time), joint_names=self._names, q=q, dq=dq, tau=tau,
             imu=ImuReading(gyro=gyro, accel=acc, orientation=quat),
-            wrenches=dict(zip(FT_SENSORS, wr)), hand_state=hand_state, servo_on=self._servo_on.copy(),
+            wrenches=dict(zip(FT_SENSORS, wr)), hand_state=dict(self._hand_state), servo_on=self._servo_on.copy(),
             motor_temperature=thermistor, lidar=tuple(self._pending_scans), camera=tuple(self._pending_images))
         self._pending_scans, self._pending_images = [], []
         return frame
@@ -271,7 +305,7 @@ class SimBackend(RobotIO):
     def _update_thermal(self) -> None:
         # Heating goes with tau^2: accumulate it every tick and step the plant (time constants of
         # minutes) at THERMAL_DECIMATION x the control period with the RMS torque.
-        tau = self.data.actuator_force[self._act]
+        tau = self.data.actuator_force[self._asel]
         self._tau_sq += tau * tau
         self._thermal_ticks += 1
         if self._thermal_ticks < THERMAL_DECIMATION:
@@ -293,7 +327,7 @@ class SimBackend(RobotIO):
     def _scan(self, stamp: float) -> LidarScan:
         m, d = self.model, self.data
         spin = (S.LIDAR_SPIN_RATE * stamp) % (2 * math.pi)
-        dirs_hub = S.lidar_directions(self._beam_angles, spin)
+        dirs_hub = S.lidar_directions(self._beam_angles, spin, self._beam_trig)
         R = d.site_xmat[self._lidar_site].reshape(3, 3)
         vec = (dirs_hub @ R.T).reshape(-1)
         pnt = d.site_xpos[self._lidar_site].copy()
@@ -325,11 +359,13 @@ class SimBackend(RobotIO):
         K = np.array([[fy, 0, CAMERA_WIDTH / 2], [0, fy, CAMERA_HEIGHT / 2], [0, 0, 1.0]])
         self._gl = (ctx, con, scn, cam, opt, rect, K,
                     np.empty((CAMERA_HEIGHT, CAMERA_WIDTH, 3), np.uint8),
+                    np.empty((CAMERA_HEIGHT, CAMERA_WIDTH), np.float32),
+                    np.empty((CAMERA_HEIGHT, CAMERA_WIDTH), np.float64),  # depth conversion work arrays
                     np.empty((CAMERA_HEIGHT, CAMERA_WIDTH), np.float32))
 
     def _render(self, stamp: float) -> CameraImage:
         self._ensure_gl()
-        ctx, con, scn, cam, opt, rect, K, rgb, depth = self._gl
+        ctx, con, scn, cam, opt, rect, K, rgb, depth = self._gl[:9]
         m, d = self.model, self.data
         ctx.make_current()
         mujoco.mjv_updateScene(m, d, opt, None, cam, mujoco.mjtCatBit.mjCAT_ALL, scn)
@@ -338,8 +374,14 @@ class SimBackend(RobotIO):
         # One render pass gives both buffers; undo OpenGL's perspective depth to metres.
         extent = m.stat.extent
         near, far = m.vis.map.znear * extent, m.vis.map.zfar * extent
-        z = (near * far / (far - depth.astype(np.float64) * (far - near))).astype(np.float32)
-        z = np.flipud(z)
+        # z = near * far / (far - depth * (far - near)) in float64, in kept work arrays
+        z64, z32 = self._gl[9], self._gl[10]
+        np.copyto(z64, depth)
+        z64 *= far - near
+        np.subtract(far, z64, out=z64)
+        np.divide(near * far, z64, out=z64)
+        np.copyto(z32, z64, casting="same_kind")
+        z = np.flipud(z32)
         img = np.flipud(rgb)
         return CameraImage(
             stamp=stamp,

@@ -72,10 +72,14 @@ def lidar_beam_angles(n: int = LIDAR_BEAMS, fov: float = LIDAR_FOV) -> np.ndarra
     return np.linspace(-fov / 2, fov / 2, n)
 
 
-def lidar_directions(angles: np.ndarray, spin_angle: float) -> np.ndarray:
-    """Unit beam directions in the hub (``head_lidar``) frame: the laser plane rolled by spin."""
+def lidar_directions(angles: np.ndarray, spin_angle: float,
+                     trig: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Unit beam directions in the hub (``head_lidar``) frame: the laser plane rolled by spin.
+
+    ``trig``: ``(cos(angles), sin(angles))`` if the caller keeps them (the beams are fixed).
+    """
     c, s = math.cos(spin_angle), math.sin(spin_angle)
-    ca, sa = np.cos(angles), np.sin(angles)
+    ca, sa = (np.cos(angles), np.sin(angles)) if trig is None else trig
     return np.stack([ca, sa * c, sa * s], axis=1)
 
 
@@ -128,17 +132,43 @@ class ImuModel:
         self._white = np.array([noise.gyro_density * bw] * 3 + [noise.accel_density * bw] * 3)
         self._sig = np.array([noise.tilt_sigma, noise.tilt_sigma, noise.yaw_sigma])
 
-    def measure(self, gyro: np.ndarray, accel: np.ndarray, quat_world_imu: np.ndarray, dt: float):
-        """Noisy gyro, accelerometer and orientation estimate (``quat_world_imu`` is xyzw)."""
-        w = self.rng.standard_normal(9)
-        white = self._white * w[:6]
-        g = gyro + self.gyro_bias + white[:3]
-        a = accel + self.accel_bias + white[3:]
+    def measure(self, gyro: np.ndarray, accel: np.ndarray, quat_world_imu, dt: float):
+        """Noisy gyro, accelerometer and orientation estimate (``quat_world_imu`` is xyzw).
+
+        Runs every control tick on 3- and 4-vectors, where a numpy call costs more than its
+        arithmetic: so Python floats, in the same operations and order as the array form
+        (``quat_from_rotvec_xyzw``, ``quat_multiply_xyzw``), giving the same numbers.
+        """
+        w = self.rng.standard_normal(9).tolist()
+        wg0, wg1, wg2, wa0, wa1, wa2 = self._white.tolist()
+        g0, g1, g2 = gyro.tolist() if isinstance(gyro, np.ndarray) else (float(x) for x in gyro)
+        a0, a1, a2 = accel.tolist() if isinstance(accel, np.ndarray) else (float(x) for x in accel)
+        bg0, bg1, bg2 = self.gyro_bias.tolist()
+        ba0, ba1, ba2 = self.accel_bias.tolist()
+        g = np.array([g0 + bg0 + wg0 * w[0], g1 + bg1 + wg1 * w[1], g2 + bg2 + wg2 * w[2]])
+        a = np.array([a0 + ba0 + wa0 * w[3], a1 + ba1 + wa1 * w[4], a2 + ba2 + wa2 * w[5]])
         # First-order Gauss-Markov error with stationary sigma = the tilt/yaw figures.
         phi = math.exp(-dt / self.noise.orientation_tau)
-        self.orientation_error = phi * self.orientation_error + self._sig * math.sqrt(1 - phi * phi) * w[6:]
-        q = quat_multiply_xyzw(quat_from_rotvec_xyzw(self.orientation_error), quat_world_imu)
-        q /= math.sqrt(float(q @ q))
+        r = math.sqrt(1 - phi * phi)
+        s0, s1, s2 = self._sig.tolist()
+        e0, e1, e2 = self.orientation_error.tolist()
+        e0, e1, e2 = phi * e0 + s0 * r * w[6], phi * e1 + s1 * r * w[7], phi * e2 + s2 * r * w[8]
+        self.orientation_error = np.array([e0, e1, e2])
+        # quat_from_rotvec_xyzw(e)
+        th = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        if th < 1e-12:
+            ax, ay, az, aw = 0.5 * e0, 0.5 * e1, 0.5 * e2, 1.0
+        else:
+            sn = math.sin(th / 2) / th
+            ax, ay, az, aw = e0 * sn, e1 * sn, e2 * sn, math.cos(th / 2)
+        # quat_multiply_xyzw(a, quat_world_imu), then normalised
+        bx, by, bz, bw = (float(x) for x in quat_world_imu)
+        qx = aw * bx + ax * bw + ay * bz - az * by
+        qy = aw * by - ax * bz + ay * bw + az * bx
+        qz = aw * bz + ax * by - ay * bx + az * bw
+        qw = aw * bw - ax * bx - ay * by - az * bz
+        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        q = np.array([qx / n, qy / n, qz / n, qw / n])
         return g, a, (q if q[3] >= 0 else -q)
 
 
@@ -171,10 +201,30 @@ class NoiseBank:
     def __init__(self, rng: np.random.Generator, size: int, frames: int = 4):
         self.rng, self.size = rng, size
         self.bank = rng.standard_normal(size * frames, dtype=np.float32)
+        self._scratch: dict[tuple, np.ndarray] = {}
+        self._scaled_bank: tuple | None = None  # (scale, scale * bank)
 
-    def draw(self) -> np.ndarray:
+    def draw(self, scale: np.float32 | None = None) -> np.ndarray:
+        """One frame of noise; ``scale * noise`` if ``scale`` is given, from a bank scaled once
+        (the same products as scaling each frame, without a frame-sized multiply per frame)."""
         start = int(self.rng.integers(0, self.bank.size - self.size))
-        return self.bank[start:start + self.size]
+        bank = self.bank if scale is None else self._scaled(scale)
+        return bank[start:start + self.size]
+
+    def _scaled(self, scale: np.float32) -> np.ndarray:
+        s = self._scaled_bank
+        if s is None or s[0] != scale:
+            s = self._scaled_bank = (scale, scale * self.bank)
+        return s[1]
+
+    def scratch(self, shape: tuple, dtype, slot: int = 0) -> np.ndarray:
+        """A work array kept between frames (its contents are not kept): the image noise makes
+        several frame-sized temporaries per frame, and fresh ones cost page faults every time."""
+        key = (tuple(shape), np.dtype(dtype).str, slot)
+        buf = self._scratch.get(key)
+        if buf is None:
+            buf = self._scratch[key] = np.empty(shape, dtype)
+        return buf
 
 
 def stereo_depth(depth: np.ndarray, k: float, bank: NoiseBank | None,
@@ -182,7 +232,11 @@ def stereo_depth(depth: np.ndarray, k: float, bank: NoiseBank | None,
     """Depth image as a stereo head delivers it: sigma = k z^2, NaN outside its range."""
     z = depth.astype(np.float32)
     if k > 0 and bank is not None:
-        z += np.float32(k) * z * z * bank.draw().reshape(z.shape)
+        # z += k * z * z * noise, evaluated left to right as written, in a kept work array
+        tmp = np.multiply(np.float32(k), z, out=bank.scratch(z.shape, np.float32))
+        tmp *= z
+        tmp *= bank.draw().reshape(z.shape)
+        z += tmp
     z[(z < depth_range[0]) | (z > depth_range[1])] = np.nan
     return z
 
@@ -193,8 +247,9 @@ def noisy_image(rgb: np.ndarray, sigma: float, exposure_sigma: float, bank: Nois
     if (sigma <= 0 and exposure_sigma <= 0) or bank is None:
         return rgb.copy()
     gain = np.float32(1.0 + rng.normal(0.0, exposure_sigma))
-    img = rgb.astype(np.float32)
+    img = bank.scratch(rgb.shape, np.float32)  # the float image: a kept work array
+    np.copyto(img, rgb)
     img *= gain
-    img += np.float32(sigma) * bank.draw().reshape(img.shape)
+    img += bank.draw(np.float32(sigma)).reshape(img.shape)
     np.clip(img, 0, 255, out=img)
     return img.astype(np.uint8)
