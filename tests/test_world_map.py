@@ -584,3 +584,126 @@ def test_a_snapshot_gives_the_voxels_seen_since_a_time():
     assert len(snap.points_seen_since(20.0)) == n_new
     again = pickle.loads(pickle.dumps(snap))
     assert len(again.points_seen_since(20.0)) == n_new
+
+
+# ------------------------------------------------------------------------------------------------
+# The fast paths (issue 4's revolution budget) give what the plain computations give
+# ------------------------------------------------------------------------------------------------
+
+
+def test_grouped_self_filter_cull_finds_exactly_the_pairs_inside():
+    """inside_shapes (union, group and shape bounds culls, then the exact test) against the exact
+    box/cylinder test of every (point, shape) pair, with a carried object in some postures."""
+    kin = M.RobotKinematics()
+    from keizoku.sim.robot import stand_posture
+
+    rng = np.random.default_rng(5)
+    S = 6
+    Q = stand_posture() + rng.uniform(-0.4, 0.4, (S, len(JOINT_NAMES)))
+    T = np.tile(np.eye(4), (S, 1, 1))
+    T[:, :3, 3] = np.c_[rng.uniform(-1, 1, (S, 2)), np.full(S, 1.05)]
+    box = CarriedObject("box", np.array([0.4, 0.3, 0.3]), "left_palm", np.eye(4))
+    carried = [box if i % 2 else None for i in range(S)]
+    shapes = kin.shapes_from(kin.joint_poses(Q, T), 0.03, carried)
+    sc = rng.integers(0, S, 60_000)
+    pts = T[sc, :3, 3] + rng.uniform(-0.8, 0.8, (sc.size, 3)) * [1.0, 1.0, 1.4]
+    inside, in_carried = M.inside_shapes(pts, sc, shapes)
+    want, want_carried = np.zeros(len(pts), bool), np.zeros(len(pts), bool)
+    for k in range(shapes.half.shape[1]):  # every pair, exactly (R^T d within the half extents)
+        local = np.einsum("pj,pji->pi", pts - shapes.centres[sc, k], shapes.rotations[sc, k])
+        h = shapes.half[sc, k]
+        hit = np.all(np.abs(local) <= h, axis=1)
+        if shapes.cylinder[k]:
+            hit &= local[:, 0] ** 2 + local[:, 1] ** 2 <= h[:, 0] ** 2
+        want |= hit
+        if shapes.carried[k]:
+            want_carried |= hit
+    assert 1000 < want.sum() < len(pts) // 2 and want_carried.sum() > 100  # both kinds are exercised
+    assert np.array_equal(inside, want) and np.array_equal(in_carried, want_carried)
+
+
+def test_scalar_probe_tail_numbers_slots_as_the_vectorised_rounds(monkeypatch):
+    """Long linear-probing runs finish in a Python loop; slots, new keys and the table must be
+    what the vectorised rounds alone give (new voxels' order is part of the map)."""
+    rng = np.random.default_rng(1)
+    batches = [rng.integers(0, 1 << 40, 3000) for _ in range(6)]
+    batches += [np.r_[b[:1500], rng.integers(0, 1 << 40, 500)] for b in batches[:3]]  # re-observed + new
+
+    def run(tail):
+        monkeypatch.setattr(M, "_SCALAR_PROBES", tail)
+        # Kept near full (load 0.9) so probe runs are long and the tail path does real work.
+        idx = M.VoxelIndex(capacity=1 << 12, max_load=0.9)
+        out = [idx.lookup_or_insert(b, idx.size) for b in batches]
+        return out, idx.table.copy(), idx.keys[: idx.size].copy(), idx.lookup(np.concatenate(batches))
+
+    fast, plain = run(24), run(0)
+    for (s1, n1), (s2, n2) in zip(fast[0], plain[0]):
+        assert np.array_equal(s1, s2) and np.array_equal(n1, n2)
+    assert np.array_equal(fast[1], plain[1]) and np.array_equal(fast[2], plain[2])
+    assert np.array_equal(fast[3], plain[3])
+    keys = fast[2]
+    assert np.array_equal(keys[fast[3]], np.concatenate(batches))  # every key finds its own slot
+    assert len(np.unique(keys)) == len(keys)
+
+
+def test_snapshot_stamps_and_heightmaps_are_copy_on_write():
+    """Published snapshots share the builder's last-seen stamps and heightmap arrays; held ones
+    keep their values while the map goes on, released ones are reused, and the state equals a
+    map that never published."""
+    rng = np.random.default_rng(4)
+    plain_v, pub_v = M.VoxelMap(max_voxels=10**7), M.VoxelMap(max_voxels=10**7)
+    plain_g = M.HeightGrid(0.02, 4.0, 0.05, recentre_distance=1.0, tile=0.5)
+    pub_g = M.HeightGrid(0.02, 4.0, 0.05, recentre_distance=1.0, tile=0.5)
+    held, reused_seen, reused_grid = [], 0, 0
+    for i in range(16):
+        robot = np.array([0.15 * i, 0.0])  # the heightmap window recentres on the way
+        b = np.c_[robot + rng.uniform(-1.5, 1.5, (1500, 2)), rng.normal(0.05 * (i % 3), 0.01, 1500)]
+        for g in (plain_g, pub_g):
+            g.follow(robot)
+        plain_v.insert(b, float(i))
+        plain_g.insert(b, float(i))
+        seen_id = None if pub_v._spare_seen is None else id(pub_v._spare_seen)
+        grid_id = None if pub_g._spare is None else id(pub_g._spare[0])
+        pub_v.insert(b, float(i))
+        pub_g.insert(b, float(i))
+        reused_seen += id(pub_v._seen) == seen_id
+        reused_grid += id(pub_g.mean) == grid_id
+        cloud, hm = pub_v.snapshot(float(i)), pub_g.snapshot()
+        if i % 4 == 1:  # kept: must never be written
+            held.append((cloud, cloud.points_seen_since(float(i) - 1.5).copy(), hm,
+                         [a.copy() for a in (hm.observed, hm.m2, hm.count, hm.samples)]))
+        del cloud, hm
+        assert all(np.array_equal(a, b) for a, b in zip(pub_v.flat(), plain_v.flat()))
+        assert all(np.array_equal(getattr(pub_g, f), getattr(plain_g, f), equal_nan=True)
+                   for f in ("mean", "m2", "count", "samples"))
+    for cloud, recent, hm, arrays in held:
+        assert np.array_equal(cloud.points_seen_since(cloud.stamp - 1.5), recent)
+        for a, b in zip((hm.observed, hm.m2, hm.count, hm.samples), arrays):
+            assert np.array_equal(a, b, equal_nan=True)
+    assert reused_seen >= 4 and reused_grid >= 4  # the ping-pong path was taken
+
+
+def test_maps_are_identical_whether_snapshots_are_held_or_released():
+    """Determinism through the copy-on-write paths: the same scans give bit-identical maps when
+    every snapshot is held (whole copies) and when each is released (ping-pong reuse)."""
+    walk = SyntheticWalk(0)
+    frames = []
+    for k in range(40 * 8):
+        t, T, q, scan = walk.sample(k)
+        frames.append((t, T, synthetic_frame(t, q, scan)))
+    maps = []
+    for hold in (True, False):
+        world, builder, kept = WorldModel(), MapBuilder(M.MapParams(plane_period=math.inf)), []
+        for t, T, f in frames:
+            world.write("pose", PoseEstimate.from_matrix(T, stamp=t), t)
+            builder.update(f, None, world)
+            if hold and builder.latest is not None and (not kept or kept[-1] is not builder.latest):
+                kept.append(builder.latest)
+        maps.append(builder.flush(world))
+    a, b = maps
+    assert a.scans == b.scans > 200 and a.cloud.n > 10_000
+    assert np.array_equal(a.cloud.keys(), b.cloud.keys()) and np.array_equal(a.cloud.state(), b.cloud.state())
+    assert np.array_equal(a.cloud.points_seen_since(-1.0), b.cloud.points_seen_since(-1.0))
+    assert np.array_equal(a.cloud._seen, b.cloud._seen)
+    for f in ("observed", "m2", "count", "samples", "height"):
+        assert np.array_equal(getattr(a.heightmap, f), getattr(b.heightmap, f), equal_nan=True)

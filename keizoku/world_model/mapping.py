@@ -32,10 +32,11 @@ Pipeline, pure functions over numpy arrays with thin stateful wrappers:
    steps are stepped on, not avoided).
 7. :class:`AccumulatedMap`: the immutable value written to world ``"map"`` once per revolution.
    It shares the voxel arrays read-only with the builder, which never writes an array a snapshot
-   holds (copy-on-write): publishing costs views and a heightmap copy; the next integration
-   writes into the state array of the snapshot before, brought up to date by copying the slots
-   changed since (ping-pong, :meth:`VoxelMap._unshare`), or copies the 4 B/voxel state if a
-   reader still holds that one.
+   holds (copy-on-write): publishing costs views of the voxel state, last-seen stamps and
+   heightmap arrays; the next integration writes into the arrays of the snapshot before,
+   brought up to date by copying the slots or cells changed since (ping-pong,
+   :meth:`VoxelMap._unshare`, :meth:`HeightGrid._unshare`), or copies them whole if a reader
+   still holds that one.
 
 Frames: everything is in the odometry-origin frame ("odom") unless a name says otherwise; the
 robot's own geometry is computed in ``base_link``. Units SI. Nothing here imports MuJoCo or the sim.
@@ -350,8 +351,57 @@ class BodyShapes:
         return self.centres - ext, self.centres + ext
 
 
-def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, lo: np.ndarray, hi: np.ndarray):
-    """Exact test of candidate points against their scan's shapes, after a per-shape bounds cull.
+_CULL_GROUP = 4  # link shapes per cull group: consecutive in LINKS order, so neighbours on a chain
+_GROUP_STARTS: dict[bytes, np.ndarray] = {}
+
+
+def _cull_groups(carried: np.ndarray) -> np.ndarray:
+    """Start of each cull group along the shape axis: runs of up to ``_CULL_GROUP`` link shapes,
+    each carried-object slot alone (so an absent one empties only its own group). Cached."""
+    key = carried.tobytes()
+    starts = _GROUP_STARTS.get(key)
+    if starts is None:
+        out, run, prev = [], 0, False
+        for i, c in enumerate(bool(x) for x in carried):
+            if i == 0 or c or prev or run >= _CULL_GROUP:
+                out.append(i)
+                run = 0
+            run, prev = run + 1, c
+        starts = np.array(out, dtype=np.int64)
+        if len(_GROUP_STARTS) > 8:
+            _GROUP_STARTS.clear()
+        _GROUP_STARTS[key] = starts
+    return starts
+
+
+@dataclass(frozen=True)
+class _ShapeBounds:
+    """Axis-aligned bounds of one batch's shapes at three levels, for :func:`_inside_pairs`.
+
+    ``lo``/``hi``: (S, k, 3) per shape; ``glo``/``ghi``: (S, G, 3) per cull group of consecutive
+    shapes (``start``, ``size``: (G,) where each group lies on the shape axis); ``ulo``/``uhi``:
+    (S, 3) per scan. Absent shapes (negative half extents) are left out of the group and scan
+    bounds (an all-absent group has an empty box: +inf / -inf).
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    glo: np.ndarray
+    ghi: np.ndarray
+    start: np.ndarray
+    size: np.ndarray
+    ulo: np.ndarray
+    uhi: np.ndarray
+
+
+def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBounds):
+    """Exact test of candidate points against their scan's shapes, after two bounds culls.
+
+    A (point, group) cull against the bounds of groups of consecutive shapes first (G ~ 10
+    columns instead of k ~ 39: most candidates are floor returns near the feet), then the
+    surviving groups' shapes' own bounds, then the exact box/cylinder test on the pairs left. A
+    group's box is the exact min/max of its shapes' boxes, so the pairs reaching the exact test
+    are the same as with the per-shape cull alone, and so is the result.
 
     Returns:
         ``(inside, carried)``: (c,) bool masks.
@@ -361,21 +411,32 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, lo: np.ndar
     carried = np.zeros(c, dtype=bool)
     if c == 0:
         return inside, carried
-    # (c, 3, k) bounds of each candidate's own scan's shapes: axis-major, so each comparison runs
-    # over contiguous (c, k) planes (a third faster than slicing (c, k, 3)).
-    L = np.ascontiguousarray(lo.transpose(0, 2, 1))[sc]
-    H = np.ascontiguousarray(hi.transpose(0, 2, 1))[sc]
+    # (c, 3, G) bounds of each candidate's own scan's groups: axis-major, so each comparison runs
+    # over contiguous (c, G) planes.
+    L = np.ascontiguousarray(b.glo.transpose(0, 2, 1))[sc]
+    H = np.ascontiguousarray(b.ghi.transpose(0, 2, 1))[sc]
     pair = p[:, 0, None] >= L[:, 0]
     pair &= p[:, 0, None] <= H[:, 0]
     pair &= p[:, 1, None] >= L[:, 1]
     pair &= p[:, 1, None] <= H[:, 1]
     pair &= p[:, 2, None] >= L[:, 2]
     pair &= p[:, 2, None] <= H[:, 2]
-    pc, pk = np.nonzero(pair)
+    pc, pg = np.nonzero(pair)
     if pc.size == 0:
         return inside, carried
+    # Each (point, group) pair becomes (point, shape) pairs for the group's members.
+    size = b.size[pg]
+    rep = np.repeat(np.arange(pc.size), size)
+    first = np.cumsum(size) - size
+    pk = b.start[pg][rep] + (np.arange(rep.size) - first[rep])
+    pc = pc[rep]
     ps = sc[pc]
-    d = p[pc] - shapes.centres[ps, pk]
+    q = p[pc]
+    ok = np.all((q >= b.lo[ps, pk]) & (q <= b.hi[ps, pk]), axis=1)
+    pc, pk, ps = pc[ok], pk[ok], ps[ok]
+    if pc.size == 0:
+        return inside, carried
+    d = q[ok] - shapes.centres[ps, pk]
     local = np.einsum("pj,pji->pi", d, shapes.rotations[ps, pk])  # R^T d
     h = shapes.half[ps, pk]
     a = np.abs(local)
@@ -388,19 +449,24 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, lo: np.ndar
     return inside, carried
 
 
-def _union_bounds(shapes: BodyShapes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per-shape bounds (S, k, 3) and their per-scan union (S, 3) over present shapes."""
+def _union_bounds(shapes: BodyShapes) -> _ShapeBounds:
+    """Per-shape bounds (S, k, 3), per cull group and their per-scan union (S, 3) over present shapes."""
     lo, hi = shapes.aabb()
     present = (shapes.half[..., 0] >= 0)[..., None]
-    return lo, hi, np.where(present, lo, np.inf).min(axis=1), np.where(present, hi, -np.inf).max(axis=1)
+    start = _cull_groups(shapes.carried)
+    glo = np.minimum.reduceat(np.where(present, lo, np.inf), start, axis=1)
+    ghi = np.maximum.reduceat(np.where(present, hi, -np.inf), start, axis=1)
+    size = np.diff(np.append(start, lo.shape[1]))
+    return _ShapeBounds(lo, hi, glo, ghi, start, size, glo.min(axis=1), ghi.max(axis=1))
 
 
 def inside_shapes(points: np.ndarray, scan_index: np.ndarray, shapes: BodyShapes) -> tuple[np.ndarray, np.ndarray]:
     """Which points lie inside a shape of their own scan's posture, and which in a carried object.
 
-    Three stages keep it cheap: the union of the scan's shapes' bounds culls most returns (they are
-    far from the robot); the survivors are tested against every shape's own bounds; only the pairs
-    that pass are transformed into the shape's frame for the exact box/cylinder test.
+    Stages keep it cheap: the union of the scan's shapes' bounds culls most returns (they are
+    far from the robot); the survivors are tested against the bounds of groups of neighbouring
+    shapes, then against the shapes of the groups they are in; only the pairs that pass are
+    transformed into the shape's frame for the exact box/cylinder test.
 
     Args:
         points: (n, 3) in the shapes' frame.
@@ -415,12 +481,12 @@ def inside_shapes(points: np.ndarray, scan_index: np.ndarray, shapes: BodyShapes
     in_carried = np.zeros(n, dtype=bool)
     if n == 0 or shapes.half.shape[1] == 0:
         return inside, in_carried
-    lo, hi, ulo, uhi = _union_bounds(shapes)
-    a, b = ulo[scan_index], uhi[scan_index]
+    bounds = _union_bounds(shapes)
+    a, b = bounds.ulo[scan_index], bounds.uhi[scan_index]
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     cand = np.flatnonzero((x >= a[:, 0]) & (x <= b[:, 0]) & (y >= a[:, 1]) & (y <= b[:, 1])
                           & (z >= a[:, 2]) & (z <= b[:, 2]))
-    ins, car = _inside_pairs(points[cand], scan_index[cand], shapes, lo, hi)
+    ins, car = _inside_pairs(points[cand], scan_index[cand], shapes, bounds)
     inside[cand] = ins
     in_carried[cand] = car
     return inside, in_carried
@@ -655,8 +721,9 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
             ok = ok & ~high
     keep = ok
     if shapes is not None and shapes.half.shape[1]:
-        lo, hi, ulo, uhi = _union_bounds(shapes)
-        ulo, uhi = (ulo - along_beam).astype(np.float32), (uhi + along_beam).astype(np.float32)
+        bounds = _union_bounds(shapes)
+        ulo = (bounds.ulo - along_beam).astype(np.float32)
+        uhi = (bounds.uhi + along_beam).astype(np.float32)
         cand = np.flatnonzero(ok & (X >= ulo[:, 0, None]) & (X <= uhi[:, 0, None]) & (Y >= ulo[:, 1, None])
                               & (Y <= uhi[:, 1, None]) & (Z >= ulo[:, 2, None]) & (Z <= uhi[:, 2, None]))
         if cand.size:
@@ -665,11 +732,11 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
             if along_beam > 0:
                 d = np.einsum("ci,cij->cj", cs[cand % n], M[sc])  # unit beam directions
                 probe = p + d * along_beam
-                ins, car = _inside_pairs(np.concatenate([p, probe]), np.concatenate([sc, sc]), shapes, lo, hi)
+                ins, car = _inside_pairs(np.concatenate([p, probe]), np.concatenate([sc, sc]), shapes, bounds)
                 m = cand.size
                 ins, car = ins[:m] | ins[m:], car[:m] | car[m:]
             else:
-                ins, car = _inside_pairs(p, sc, shapes, lo, hi)
+                ins, car = _inside_pairs(p, sc, shapes, bounds)
             n_in = int(np.count_nonzero(ins))
             if n_in:
                 n_car = int(np.count_nonzero(car))
@@ -732,6 +799,7 @@ KEY_LIMIT = 1 << KEY_BITS
 _KEY_MASK = KEY_LIMIT - 1
 _EMPTY = np.int64(-1)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_SCALAR_PROBES = 24  # probe runs left for fewer keys than this finish in a Python loop
 
 
 def voxel_indices(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -809,7 +877,9 @@ class VoxelIndex:
 
     def _hash(self, keys: np.ndarray) -> np.ndarray:
         # Fibonacci hashing: the high bits of key * 2^64/phi spread neighbouring voxels apart.
-        return ((keys.view(np.uint64) * _GOLDEN) >> self._shift).astype(np.int64)
+        h = keys.view(np.uint64) * _GOLDEN
+        h >>= self._shift
+        return h.view(np.int64)  # < 2^bits: the same value as int64
 
     def _grow_keys(self, n: int) -> None:
         if n > self.keys.size:
@@ -867,9 +937,9 @@ class VoxelIndex:
         # the table at their home cell (re-observed voxels).
         s = np.take(tab, pos)
         slots = s.astype(np.int64)
-        hit = s >= 0
-        hi = np.flatnonzero(hit)
-        hit[hi] = np.take(self.keys, s[hi]) == keys[hi]
+        # An empty cell (-1) reads the last key: a valid index, and masked out by s >= 0.
+        hit = np.take(self.keys, s) == keys
+        hit &= s >= 0
         miss = np.flatnonzero(~hit)
         ai, ap = self._to_key_or_empty(keys, pos[miss], slots, miss)
         new_parts: list[np.ndarray] = []
@@ -907,12 +977,11 @@ class VoxelIndex:
         tab, mask = self.table, self.mask
         pk = keys[idx]
         out_i, out_p = [], []
-        while idx.size:
+        while idx.size > _SCALAR_PROBES:
             s = np.take(tab, pos)
             emp = s < 0
-            hit = ~emp
-            ne = np.flatnonzero(hit)
-            hit[ne] = np.take(self.keys, s[ne]) == pk[ne]
+            hit = np.take(self.keys, s) == pk  # an empty cell reads the last key: masked below
+            hit &= ~emp
             if hit.any():
                 slots[idx[hit]] = s[hit]
             if emp.any():
@@ -920,6 +989,29 @@ class VoxelIndex:
                 out_p.append(pos[emp])
             go = ~(hit | emp)
             idx, pk, pos = idx[go], pk[go], (pos[go] + 1) & mask
+        if idx.size:
+            # The last few keys of long probe runs one by one: each vectorised round costs a dozen
+            # numpy calls, more than a handful of scalar probes. Absent keys are reported in the
+            # order the rounds would report them (by probe count, then position), so new slots
+            # are numbered exactly as before.
+            keys_of = self.keys
+            ends = []
+            for j, (i, p, key) in enumerate(zip(idx.tolist(), pos.tolist(), pk.tolist())):
+                r = 0
+                while True:
+                    s_ = int(tab[p])
+                    if s_ < 0:
+                        ends.append((r, j, i, p))
+                        break
+                    if int(keys_of[s_]) == key:
+                        slots[i] = s_
+                        break
+                    p = (p + 1) & mask
+                    r += 1
+            if ends:
+                ends.sort()
+                out_i.append(np.array([e[2] for e in ends], dtype=np.int64))
+                out_p.append(np.array([e[3] for e in ends], dtype=np.int64))
         if not out_i:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         return np.concatenate(out_i), np.concatenate(out_p)
@@ -1025,10 +1117,11 @@ class VoxelMap:
 
     Why this layout: a lidar revolution in a room re-observes voxels all over the map, so a
     copy-on-write scheme by blocks ends up copying most blocks anyway; with 4 bytes of mutable
-    state per voxel the whole of it is copied once per published snapshot (2.6 MB at 660k voxels),
-    cheaper than per-block bookkeeping, and every update is one flat vectorised gather/scatter.
-    Usually not even that: once the snapshot before the newest is released, its array is reused
-    and only the slots written since are copied into it (:meth:`_unshare`).
+    state per voxel (and 4 of last-seen stamp) the whole of it could be copied once per published
+    snapshot (2.6 MB at 660k voxels), cheaper than per-block bookkeeping, and every update is one
+    flat vectorised gather/scatter. Usually not even that: once the snapshot before the newest is
+    released, its arrays are reused and only the slots written since are copied into them
+    (:meth:`_unshare`).
 
     Args:
         voxel_size: voxel edge [m].
@@ -1037,7 +1130,8 @@ class VoxelMap:
         max_count: centroid saturation count (<= 255; see :class:`MapParams`).
     """
 
-    _spare: np.ndarray | None = None  # class defaults: maps pickled before the spare existed
+    _spare: np.ndarray | None = None  # class defaults: maps pickled before the spares existed
+    _spare_seen: np.ndarray | None = None
 
     def __init__(self, voxel_size: float = 0.025, max_voxels: int = 2_000_000, evict_to: float = 0.75,
                  max_count: int = 32):
@@ -1059,34 +1153,39 @@ class VoxelMap:
         self._drop_spare()
 
     def _drop_spare(self) -> None:
-        # The state array of the snapshot before the newest (see _unshare), and the slots written
-        # into the current state since the two last agreed.
+        # The state and last-seen arrays of the snapshot before the newest (see _unshare), and the
+        # slots written into the current ones since the two pairs last agreed.
         self._spare: np.ndarray | None = None
+        self._spare_seen: np.ndarray | None = None
         self._dirty: list[np.ndarray] = []
         self._dirty_n = 0
 
     def _unshare(self) -> None:
-        """Make the state writable without touching what a published snapshot holds.
+        """Make the state and last-seen stamps writable without touching what a snapshot holds.
 
-        Copy-on-write by ping-pong: the builder keeps the state array of the snapshot before the
-        newest one. Once no snapshot holds it any more (its reference count says only this map does;
-        the world keeps one ``map`` value), it is brought up to date by copying just the slots
-        written since (one revolution's voxels, ~20k) and becomes the current state again, instead
-        of copying all of it (4 B x 1.5 M voxels per revolution). If a reader still holds it (a
-        plane worker, a checkpoint being written, a test), the whole state is copied as before.
+        Copy-on-write by ping-pong: the builder keeps the state and last-seen arrays of the
+        snapshot before the newest one. Once no snapshot holds them any more (their reference
+        counts say only this map does; the world keeps one ``map`` value), they are brought up to
+        date by copying just the slots written since (one revolution's voxels, ~20k) and become
+        the current arrays again, instead of copying all of them (2 x 4 B x 1.6 M voxels per
+        revolution). If a reader still holds them (a plane worker, a checkpoint being written, a
+        test), both are copied whole.
         """
-        spare = self._spare
-        # Two references when free: self._spare and getrefcount's own argument.
-        if spare is not None and spare.size == self._state.size and sys.getrefcount(spare) <= 3:
-            del spare
+        spare, spare_seen = self._spare, self._spare_seen
+        # Three references each when free: the attribute, the local and getrefcount's argument.
+        if (spare is not None and spare_seen is not None and spare.size == self._state.size
+                and sys.getrefcount(spare) <= 3 and sys.getrefcount(spare_seen) <= 3):
+            del spare, spare_seen
             if self._dirty:
                 d = np.concatenate(self._dirty) if len(self._dirty) > 1 else self._dirty[0]
                 self._spare[d] = self._state[d]
+                self._spare_seen[d] = self._seen[d]
             self._spare, self._state = self._state, self._spare
+            self._spare_seen, self._seen = self._seen, self._spare_seen
         else:
-            del spare
-            self._spare = self._state
-            self._state = self._state.copy()
+            del spare, spare_seen
+            self._spare, self._spare_seen = self._state, self._seen
+            self._state, self._seen = self._state.copy(), self._seen.copy()
         self._dirty, self._dirty_n = [], 0
         self._shared = False
 
@@ -1094,8 +1193,9 @@ class VoxelMap:
         return self.n
 
     def nbytes(self) -> int:
-        """Bytes held by the map (arrays at their capacity, hash)."""
-        return self._state.nbytes + self._seen.nbytes + self._scratch.nbytes + self.index.nbytes
+        """Bytes held by the map (arrays at their capacity, the copy-on-write spares, hash)."""
+        spares = sum(a.nbytes for a in (self._spare, self._spare_seen) if a is not None)
+        return self._state.nbytes + self._seen.nbytes + self._scratch.nbytes + self.index.nbytes + spares
 
     def _grow(self, n: int) -> None:
         cap = self._state.size
@@ -1125,16 +1225,26 @@ class VoxelMap:
         points = np.asarray(points, dtype=float)
         if points.size == 0:
             return 0
-        scaled = points * (1.0 / self.voxel_size)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be (m, 3), got shape {points.shape}")
+        # Coordinate-major (3, m) work arrays: every per-axis pass below reads contiguous memory.
+        scaled = np.empty((3, len(points)))
+        np.multiply(points.T, 1.0 / self.voxel_size, out=scaled)
         fl = np.floor(scaled)
         ijk = fl.astype(np.int64)
         if ijk.min() < -KEY_OFFSET or ijk.max() >= KEY_OFFSET:
-            ok = np.all((ijk >= -KEY_OFFSET) & (ijk < KEY_OFFSET), axis=1)
-            ijk, scaled, fl = ijk[ok], scaled[ok], fl[ok]
+            ok = np.all((ijk >= -KEY_OFFSET) & (ijk < KEY_OFFSET), axis=0)
+            ijk, scaled, fl = ijk[:, ok], scaled[:, ok], fl[:, ok]
             if ijk.size == 0:
                 return 0
         scaled -= fl  # position inside the voxel, [0, 1) per axis
-        keys = pack_keys(ijk)
+        del fl
+        ijk += KEY_OFFSET  # pack_keys on the (3, m) layout, in place
+        ijk[0] <<= 2 * KEY_BITS
+        ijk[1] <<= KEY_BITS
+        keys = ijk[0] | ijk[1]
+        keys |= ijk[2]
+        del ijk
         n0 = self.n
         slots, new_keys = self.index.lookup_or_insert(keys, n0)  # new keys are stored by the index
         n_new = int(new_keys.size)
@@ -1143,28 +1253,37 @@ class VoxelMap:
             self.n = n0 + n_new
         uniq, grp = group_ids(slots, self._scratch)
         k = uniq.size
-        self._seen[uniq] = stamp
         off, n_old = _unpack_state(np.take(self._state, uniq))
         cnt = np.bincount(grp, minlength=k)
-        mean = np.stack([np.bincount(grp, scaled[:, i], minlength=k) for i in range(3)], axis=1)
-        mean /= cnt[:, None]
+        mean = np.empty((3, k))
+        for i in range(3):
+            mean[i] = np.bincount(grp, scaled[i], minlength=k)
+        mean /= cnt
         n_old = n_old.astype(np.int64)
         # Saturated voxels get no weight (their centroid and count stay): cheaper than splitting
         # the batch into moving and saturated voxels.
         k_eff = np.clip(self.max_count - n_old, 0, cnt)
         total = n_old + k_eff
-        old = off * (0.5 / OFFSET_STEPS) + 0.5  # [0, 1) units
+        old = np.empty((3, k))
+        np.multiply(off.T, 0.5 / OFFSET_STEPS, out=old)
+        old += 0.5  # [0, 1) units
+        # Running mean, old + (new - old) * k_eff / total, back to int8 offset steps. The same
+        # operations in the same order as a plain expression (maps are bit-identical), in place.
         mean -= old
-        mean *= (k_eff / total)[:, None]
-        mean += old - 0.5
+        mean *= k_eff / total
+        old -= 0.5
+        mean += old
         mean *= 2.0 * OFFSET_STEPS
+        np.rint(mean, out=mean)
+        np.clip(mean, -OFFSET_STEPS, OFFSET_STEPS, out=mean)
         packed = np.empty((k, 4), np.uint8)
-        packed[:, :3] = np.clip(np.rint(mean), -OFFSET_STEPS, OFFSET_STEPS).astype(np.int8).view(np.uint8)
+        np.copyto(packed[:, :3].view(np.int8).T, mean, casting="unsafe")  # integers in [-127, 127]
         packed[:, 3] = total
-        if self._shared:  # copy-on-write: a snapshot holds the current state array
+        if self._shared:  # copy-on-write: a snapshot holds the current state and stamps
             self._unshare()
         self._state[uniq] = packed.view(np.uint32).reshape(-1)
-        if self._spare is not None:  # remember what the spare lacks (bounded: else forget it)
+        self._seen[uniq] = stamp
+        if self._spare is not None:  # remember what the spares lack (bounded: else forget them)
             self._dirty.append(uniq)
             self._dirty_n += uniq.size
             if self._dirty_n > self.n // 4:
@@ -1174,12 +1293,12 @@ class VoxelMap:
         return n_new
 
     def snapshot(self, stamp: float) -> VoxelCloud:
-        """An immutable view of the cloud now (cheap: views; the next change copies 4 B/voxel)."""
+        """An immutable view of the cloud now (views: the next change writes elsewhere, see
+        :meth:`_unshare`)."""
         self._shared = True
         n = self.n
-        # the observation stamps change in place on every insert: copied (4 B/voxel), not shared
         return VoxelCloud(self.voxel_size, self.index.keys[:n].view(), self._state[:n].view(), stamp,
-                          self._seen[:n].copy())
+                          self._seen[:n].view())
 
     def centroids(self, sl: slice = slice(None)) -> np.ndarray:
         """Decoded centroids of a slot range (float64)."""
@@ -1304,8 +1423,8 @@ class HeightMap:
         fill_levels: pull-push levels of :attr:`height`.
 
     ``height`` (holes filled) and ``variance`` are computed on first use and cached, so publishing
-    a heightmap every revolution costs four array copies; the fill is paid once per snapshot, by
-    its first reader.
+    a heightmap every revolution costs four array views (:meth:`HeightGrid.snapshot`, copy-on-write);
+    the fill is paid once per snapshot, by its first reader.
     """
 
     observed: np.ndarray
@@ -1410,10 +1529,50 @@ class HeightGrid:
         self._scratch = np.zeros(self.n * self.n, np.int32)
         self.store: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
         self.stamp = 0.0
+        self._shared = False  # a snapshot holds the current arrays
+        self._drop_spare()
+
+    def _drop_spare(self) -> None:
+        # The arrays of the snapshot before the newest (see _unshare), and the cells written into
+        # the current ones since the two sets last agreed.
+        self._spare: tuple[np.ndarray, ...] | None = None
+        self._dirty: list[np.ndarray] = []
+        self._dirty_n = 0
+
+    def _unshare(self) -> None:
+        """Make the cell arrays writable without touching what a published snapshot holds.
+
+        Copy-on-write by ping-pong, as :meth:`VoxelMap._unshare`: the arrays of the snapshot before
+        the newest, once nobody else holds them, are brought up to date by copying the cells
+        written since (a revolution's ~9k of 160k) and written into next; if a reader still holds
+        them (a planner keeping a heightmap), the four arrays are copied whole.
+        """
+        arrays = (self.mean, self.m2, self.samples, self.count)
+        spare = self._spare
+        free = spare is not None
+        if free:
+            for a in spare:  # free: referenced by the spare tuple, this loop and getrefcount only
+                if sys.getrefcount(a) > 3:
+                    free = False
+            del a
+        if free:
+            if self._dirty:
+                d = np.concatenate(self._dirty) if len(self._dirty) > 1 else self._dirty[0]
+                for dst, src in zip(spare, arrays):
+                    dst.reshape(-1)[d] = src.reshape(-1)[d]
+                del dst, src
+            self.mean, self.m2, self.samples, self.count = spare
+        else:
+            self.mean, self.m2, self.samples, self.count = (a.copy() for a in arrays)
+        del spare
+        self._spare = arrays
+        self._dirty, self._dirty_n = [], 0
+        self._shared = False
 
     def nbytes(self) -> int:
         own = sum(a.nbytes for a in (self.mean, self.m2, self.samples, self.count, self._scratch))
-        return own + sum(a.nbytes for t in self.store.values() for a in t)
+        spare = sum(a.nbytes for a in self._spare) if self._spare is not None else 0
+        return own + spare + sum(a.nbytes for t in self.store.values() for a in t)
 
     @property
     def centre(self) -> np.ndarray | None:
@@ -1455,6 +1614,8 @@ class HeightGrid:
         dcol, drow = target[0] - old[0], target[1] - old[1]
         self.mean, self.m2, self.samples, self.count = (_shift(a, drow, dcol, f) for a, f in zip(arrays, fills))
         self.origin_ij = target
+        self._shared = False  # new arrays, nobody else's; the spare is of the old window
+        self._drop_spare()
         for i in range(self.tiles):  # bring back the remembered tiles that enter it
             for j in range(self.tiles):
                 tx, ty = nt[0] + i, nt[1] + j
@@ -1483,24 +1644,25 @@ class HeightGrid:
         """
         if self.origin_ij is None or len(points) == 0:
             return
-        r = self.resolution
+        r, n_side = self.resolution, self.n
         col = np.floor(points[:, 0] * (1.0 / r)).astype(np.int64)
         col -= self.origin_ij[0]
         row = np.floor(points[:, 1] * (1.0 / r)).astype(np.int64)
         row -= self.origin_ij[1]
-        ok = (col >= 0) & (col < self.n) & (row >= 0) & (row < self.n)
+        # 0 <= i < n in one comparison: a negative index is a huge unsigned one.
+        ok = col.view(np.uint64) < n_side
+        ok &= row.view(np.uint64) < n_side
         if keep is not None:
             ok &= keep
+        row *= n_side
+        row += col
+        cell, z = row, points[:, 2]
         if not ok.all():
-            col, row, z = col[ok], row[ok], points[ok, 2]
+            cell, z = cell[ok], z[ok]
             if len(z) == 0:
                 return
-        else:
-            z = points[:, 2]
-        cell = row * self.n + col
         uniq, g = group_ids(cell, self._scratch)
         k = uniq.size
-        self.count.reshape(-1)[uniq] += np.bincount(g, minlength=k).astype(np.int32)
         gmax = np.full(k, -np.inf)
         np.maximum.at(gmax, g, z)
         top = z >= gmax[g] - self.band
@@ -1508,7 +1670,10 @@ class HeightGrid:
         nb = np.bincount(gt, minlength=k).astype(float)
         mb = np.bincount(gt, zt, minlength=k) / nb
         m2b = np.maximum(np.bincount(gt, zt * zt, minlength=k) - nb * mb * mb, 0.0)
+        if self._shared:  # copy-on-write: a snapshot holds the current arrays
+            self._unshare()
         flat_mean, flat_m2, flat_n = self.mean.reshape(-1), self.m2.reshape(-1), self.samples.reshape(-1)
+        self.count.reshape(-1)[uniq] += np.bincount(g, minlength=k).astype(np.int32)
         na = flat_n[uniq].astype(float)
         ma = flat_mean[uniq].astype(float)
         m2a = flat_m2[uniq].astype(float)
@@ -1516,24 +1681,34 @@ class HeightGrid:
             replace = (na == 0) | (mb > ma + self.band)
             keep = ~replace & (mb < ma - self.band)
         merge = ~replace & ~keep
-        n = np.where(replace, nb, np.where(merge, na + nb, na))
+        nsum = na + nb
+        n = np.where(replace, nb, np.where(merge, nsum, na))
         delta = mb - ma
         with np.errstate(invalid="ignore", divide="ignore"):
-            m_merge = ma + delta * nb / (na + nb)
-            m2_merge = m2a + m2b + delta * delta * na * nb / (na + nb)
+            m_merge = ma + delta * nb / nsum
+            m2_merge = m2a + m2b + delta * delta * na * nb / nsum
         mean = np.where(replace, mb, np.where(merge, m_merge, ma))
         m2 = np.where(replace, m2b, np.where(merge, m2_merge, m2a))
         flat_mean[uniq] = mean
         flat_m2[uniq] = m2
         flat_n[uniq] = n
+        if self._spare is not None:  # remember what the spare lacks (bounded: else forget it)
+            self._dirty.append(uniq)
+            self._dirty_n += uniq.size
+            if self._dirty_n > n_side * n_side // 4:
+                self._drop_spare()
         self.stamp = max(self.stamp, float(stamp))
 
     def snapshot(self, fill_levels: int = 4) -> HeightMap:
-        """An immutable copy of the window (holes are filled lazily by :attr:`HeightMap.height`)."""
+        """An immutable view of the window (holes are filled lazily by :attr:`HeightMap.height`).
+
+        It shares the arrays; the next insert writes into others (:meth:`_unshare`).
+        """
         r = self.resolution
         origin = np.zeros(2) if self.origin_ij is None else np.array(self.origin_ij, dtype=float) * r
-        return HeightMap(observed=self.mean.copy(), m2=self.m2.copy(), count=self.count.copy(),
-                         samples=self.samples.copy(), origin=origin, resolution=r, stamp=self.stamp,
+        self._shared = True
+        return HeightMap(observed=self.mean.view(), m2=self.m2.view(), count=self.count.view(),
+                         samples=self.samples.view(), origin=origin, resolution=r, stamp=self.stamp,
                          fill_levels=fill_levels)
 
     def load(self, hm: HeightMap) -> None:
@@ -1547,6 +1722,8 @@ class HeightGrid:
         self.samples = np.array(hm.samples, dtype=np.int32)
         self.count = np.array(hm.count, dtype=np.int32)
         self.stamp = float(hm.stamp)
+        self._shared = False
+        self._drop_spare()
 
 
 def _shift(a: np.ndarray, drow: int, dcol: int, fill: Any) -> np.ndarray:
@@ -2114,7 +2291,7 @@ class MapAccumulator:
         self.planes_stamp = float(stamp)
 
     def publish(self) -> AccumulatedMap:
-        """The immutable map now (cheap: shared voxel arrays, one heightmap copy; fill on demand)."""
+        """The immutable map now (cheap: shared voxel and heightmap arrays; fill on demand)."""
         hm = self.grid.snapshot(self.params.fill_levels) if self.grid.origin_ij is not None else None
         return AccumulatedMap(self.voxels.snapshot(self.stamp), hm, self.planes, self.stamp, self.scans,
                               self.dropped, self.rejected, self.planes_stamp)
