@@ -369,9 +369,10 @@ class GaitGenerator:
             rec = self._swing_start[side] = (t_support, start)
         t0, start = rec
         t1 = part.t_end
-        end = part.landing(side)
+        # Python floats: numpy scalar arithmetic costs more than the numbers (same operations)
+        (sx, sy, sz), (ex, ey, ez) = start.tolist(), part.landing(side).tolist()
         s = (t - t0) / max(t1 - t0, 1e-6)
-        dz = end[2] - start[2]
+        dz = ez - sz
         # Phases (fractions of the swing): (rise end, travel start, travel end, descent start).
         if dz > 0.02:  # up: clear the edge before moving over it
             rise, a, b, down = 0.4, 0.3, 0.85, 0.8
@@ -380,16 +381,14 @@ class GaitGenerator:
         else:
             rise, a, b, down = 0.4, 0.1, 0.9, 0.6
         h = _smooth((s - a) / (b - a))
-        apex = max(start[2], end[2]) + self.params.step_height
+        apex = max(sz, ez) + self.params.step_height
         if s < rise:
-            z = start[2] + (apex - start[2]) * _smooth(s / rise)
+            z = sz + (apex - sz) * _smooth(s / rise)
         elif s < down:
             z = apex
         else:
-            z = apex + (end[2] - apex) * _smooth((s - down) / (1.0 - down))
-        p = start + h * (end - start)
-        p[2] = z
-        return p, s, down
+            z = apex + (ez - apex) * _smooth((s - down) / (1.0 - down))
+        return np.array([sx + h * (ex - sx), sy + h * (ey - sy), z]), s, down
 
     def zmp_reference(self) -> np.ndarray:
         """(2,) the planned ZMP now (the LIPM's: CoM minus CoM acceleration / omega^2)."""

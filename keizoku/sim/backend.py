@@ -146,6 +146,7 @@ class SimBackend(RobotIO):
         self._lo_tol, self._hi_tol = self._lower - 1e-6, self._upper + 1e-6  # validate_command's tolerance
         self._limit_applied: object = _UNSET  # the torque limit written to the actuators last
         self._hand_key: tuple | None = None
+        self._sigma_for: S.NoiseConfig | None = None  # the noise figures self._sigma was built from
         self._hand_state: dict[str, str] = {}
         self._image_noise = S.NoiseBank(self.rng, CAMERA_HEIGHT * CAMERA_WIDTH * 3)
         self._depth_noise = S.NoiseBank(self.rng, CAMERA_HEIGHT * CAMERA_WIDTH)
@@ -213,11 +214,16 @@ class SimBackend(RobotIO):
     def tick(self) -> None:
         m, d = self.model, self.data
         t0 = time.perf_counter()
-        for _ in range(_SUBSTEPS):
-            d.ctrl[self._asel] = self._ctrl if self._brake_q is None else np.where(self._servo_on, self._brake_q, self._ctrl)
-            mujoco.mj_step(m, d)
-            for mech in self.scene.mechanisms:
-                mech(m, d)
+        ctrl = self._ctrl if self._brake_q is None else np.where(self._servo_on, self._brake_q, self._ctrl)
+        if self.scene.mechanisms:
+            for _ in range(_SUBSTEPS):
+                d.ctrl[self._asel] = ctrl
+                mujoco.mj_step(m, d)
+                for mech in self.scene.mechanisms:
+                    mech(m, d)
+        else:  # nothing to run between the physics steps: MuJoCo loops them itself
+            d.ctrl[self._asel] = ctrl
+            mujoco.mj_step(m, d, _SUBSTEPS)
         t1 = time.perf_counter()
         self.timing.physics += t1 - t0
         self._update_thermal()
@@ -275,19 +281,25 @@ class SimBackend(RobotIO):
         d, n = self.data, self.noise
         nj = len(self._names)
         # One draw per tick for all proprioceptive white noise: encoders, velocities, torques,
-        # wrenches, thermistors (in that order).
+        # thermistors, wrenches (in that order).
         w = self.rng.standard_normal(4 * nj + 24)
-        q = d.qpos[self._qsel] + n.encoder_sigma * w[:nj]
-        dq = d.qvel[self._vsel] + n.velocity_sigma * w[nj:2 * nj]
-        tau = d.actuator_force[self._asel] + n.torque_sigma * w[2 * nj:3 * nj]
-        thermistor = self.thermal.housing_temperature + n.thermistor_sigma * w[3 * nj:4 * nj]
+        if self._sigma_for is not n:  # each draw's sigma, in the draw's order (one multiply)
+            self._sigma_for = n
+            self._sigma = np.concatenate([np.full(nj, n.encoder_sigma), np.full(nj, n.velocity_sigma),
+                                          np.full(nj, n.torque_sigma), np.full(nj, n.thermistor_sigma),
+                                          self._wrench_sigma.reshape(-1)])
+        w = self._sigma * w
+        q = d.qpos[self._qsel] + w[:nj]
+        dq = d.qvel[self._vsel] + w[nj:2 * nj]
+        tau = d.actuator_force[self._asel] + w[2 * nj:3 * nj]
+        thermistor = self.thermal.housing_temperature + w[3 * nj:4 * nj]
         qw, qx, qy, qz = d.xquat[self._imu_body].tolist()
         sd = d.sensordata
         gyro, acc, quat = self.imu_model.measure(sd[self._gyro_sel], sd[self._accel_sel], (qx, qy, qz, qw), CONTROL_DT)
         # MuJoCo's force/torque sensors give what the child exerts on the parent; a real F/T
         # sensor under the sole reports the environment's push on the robot: flip the sign.
         raw = -sd[self._ft_sel].reshape(4, 6)
-        wr = np.minimum(np.maximum(raw + self._wrench_sigma * w[4 * nj:].reshape(4, 6), _NEG_WRENCH_LIMITS),
+        wr = np.minimum(np.maximum(raw + w[4 * nj:].reshape(4, 6), _NEG_WRENCH_LIMITS),
                         S.WRENCH_LIMITS)  # np.clip's wrappers cost more
         key = (self._holding["left"], self._holding["right"], self._hand_closed["left"], self._hand_closed["right"])
         if key != self._hand_key:  # the hands' report changes only when a hand closes, opens or grasps
