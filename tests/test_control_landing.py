@@ -3,7 +3,8 @@
 A map never gives footholds better than +-2-3 cm. The controller copes as hrpsys-base's
 stabiliser does (Kajita et al. 2010): touchdown adaptation of the swing foot (it stops where its
 F/T sensor feels the floor, or searches a little lower) and foot force difference control in double
-support (off by default; tested here on its own). The sim trials run the controller on the sensor frame only; ground truth (pelvis and sole
+support (on by default; the trials here switch it explicitly, to test each remedy on its own).
+The sim trials run the controller on the sensor frame only; ground truth (pelvis and sole
 poses from the SimBackend) only scores them. The same walk with both remedies switched off falls:
 that is measured here too, so the test shows what the remedies do.
 """
@@ -143,7 +144,7 @@ def test_touchdown_searches_lower_when_the_floor_is_not_there():
 
 def test_force_difference_control_finds_a_stance_foot_planned_1cm_high():
     """The robot stands, its right sole planned 1 cm above the floor (a test set-up), and starts a
-    walk with foot force difference control on (it is off by default, see ``stabilizer``): in the
+    walk with foot force difference control on (and, to compare, off): in the
     start double support the control moves the feet about 1 cm relative to each other (right
     down, left up) so the loads follow the desired ZMP, and at lift-off the right (stance) foot
     keeps its half of it."""
@@ -179,7 +180,7 @@ def test_force_difference_control_finds_a_stance_foot_planned_1cm_high():
 @pytest.mark.parametrize("error, force_difference", [(Z_ERROR, False), (-Z_ERROR, False), (Z_ERROR, True)])
 def test_walks_flat_floor_with_footholds_2cm_off(error, force_difference):
     """8 footsteps (and the closing one) whose z is alternately 2 cm too low and too high; by
-    default (touchdown adaptation) and with foot force difference control on as well."""
+    touchdown adaptation alone and with foot force difference control on as well."""
     result, tilt, sole_tilt, sole_z = _scored_walk("flat", 0, _wrong_heights(towards(1.6), error),
                                                    force_difference=force_difference)
     assert not result.fell, result.fall_reason

@@ -91,16 +91,31 @@ class ValveStandIn(Estimator):
         world.write("targets", targets, frame.stamp)
 
 
+class OffsetStance:
+    """The skill's stance planner with a deliberate error: (forward, left, yaw) [m, m, rad] in the
+    stance's own frame (a walk that ends a few cm off the planned stance: the mission's is 1-3 cm
+    after a long walk). Within the skill's stance tolerance the skill turns from there."""
+
+    def __init__(self, hand: str, error=(0.0, 0.0, 0.0)):
+        self.planner, self.error = ValveStance(hand), tuple(float(v) for v in error)
+
+    def __call__(self, recognition):
+        x, y, yaw = self.planner(recognition)
+        dx, dy, dyaw = self.error
+        return (x + dx * math.cos(yaw) - dy * math.sin(yaw), y + dx * math.sin(yaw) + dy * math.cos(yaw), yaw + dyaw)
+
+
 def valve_runner(seed: int, offset=(0.0, 0.0, 0.0), turns: float = 1.0, hand: str = "right",
-                 direction: str = "ccw", max_seconds: float = 90.0):
+                 direction: str = "ccw", max_seconds: float = 90.0, stance_error=(0.0, 0.0, 0.0)):
     """A runner that approaches the valve (recognise-while-moving on the stand-in's target, to the
-    skill's stance) and turns it. Returns (runner, turn_valve node, stand-in)."""
+    skill's stance, off by ``stance_error``: see :class:`OffsetStance`) and turns it. Returns
+    (runner, turn_valve node, stand-in)."""
     sim = SimBackend("valve", seed, lidar=False, camera=False)
     nodes = {}
 
     def build(ctx):
-        approach = ctx.approach(name="approach_valve", target="valve", planner=ValveStance(hand), latency=0.3,
-                                initial_goal=(1.6, 0.0, 0.0))
+        approach = ctx.approach(name="approach_valve", target="valve", planner=OffsetStance(hand, stance_error),
+                                latency=0.3, initial_goal=(1.6, 0.0, 0.0))
         turn = ctx.skill("turn_valve", name="turn_valve", turns=turns, hand=hand, direction=direction)
         nodes["turn"] = turn
         return py_trees.composites.Sequence(name="valve", memory=True, children=[approach, turn])
@@ -147,7 +162,7 @@ def test_arc_and_angle_helpers():
     assert np.allclose(standoff(T, 0.1)[:3, 3], T[:3, 3] - 0.1 * T[:3, 2])
     assert sensor_in_palm("right") == pytest.approx((-0.07, 0.0, -0.045), abs=1e-5)
     x, y, yaw = valve_stance((2.0, 0.5, 0.0, 0.0, 0.0, math.pi / 2), "right")
-    assert (x, y, yaw) == pytest.approx((2.10, -0.05, math.pi / 2))
+    assert (x, y, yaw) == pytest.approx((2.10, 0.02, math.pi / 2))  # 0.48 m back, 0.10 m to the right
 
 
 # --- on the simulator (slow) ----------------------------------------------------------------------

@@ -33,15 +33,21 @@ stabiliser closes two loops, in the way of hrpsys-base's (Kajita et al. 2010):
    them, and with hands on a valve rim the desired ZMP does not know the rim's force, so the
    control tilted the body to even the loads and spoilt the hand's arc (turn_valve, valve scene
    seed 0, abandoned the wheel after 30 deg: the arc's circle fit 2.8 mm rms against 0.5 mm
-   without it). **It is off by default** (``force_difference``): even while walking only, the
-   same trial still abandoned the wheel (after 238 deg, or 29 deg at 0.8x the gain; seed 1 turned
-   it), while the gait's touchdown adaptation alone walks footholds 2-3 cm off their height
-   (``tests/test_control_landing.py``), except every footstep of a step walk 2 cm off, which
-   needs this as well. Why it spoils a later turn was not found (it also interacts with the
-   touchdown adaptation: with that off it did not); until it is, turn it on per controller where
-   walking on bad footholds matters more than the valve (``keizoku run step_valve --seed 0``
-   with it on walked the step and reached the valve; off, as with neither remedy, it fell at
-   t = 12.6 s).
+   without it). **It is on by default** (``force_difference``). With it on while walking only,
+   the valve trial used to fall short (0.90 turns, or 238 deg earlier). Why, measured tick by tick
+   against the same trial with it off (seed 0): the walk's last double support leaves a residual
+   ``dz`` that is folded into the standing feet (0.8 mm: left -0.7 mm, right +0.2 mm), and the
+   robot stands 0.2 deg rolled instead of 0.0; the first two strokes were the same within a
+   degree. In the third, the arm, which reached the lowest grip marks at full stretch (elbow
+   0.0-0.1 rad) from turn_valve's 0.55 m stance, bent its elbow the other way (to its +60 deg
+   limit instead of toward -70 deg), could not follow the rim, and the held rim dragged the body
+   (870 N at the wrist, the feet slid 1.3 cm, the count ran 47 deg ahead of the wheel). The
+   correction was only the hair that tipped a singular arm: from a 0.48 m stance (elbow -0.9 rad
+   at the grasp) the trial turns a full turn with it on (turn_valve's notes). Touchdown
+   adaptation alone walks footholds 2-3 cm off their height (``tests/test_control_landing.py``),
+   except every footstep of a step walk 2 cm off, which needs this as well; ``keizoku run
+   step_valve --seed 0`` with it on walked the step and reached the valve; off, as with neither
+   remedy, it fell at t = 12.6 s.
 
 Feeding back the *kinematic* CoM (measured joints) instead was tried first: the commanded motion
 itself is then in the loop with gain k(1 + s/omega) through the servos, which oscillated at once;
@@ -71,7 +77,7 @@ class StabilizerParams:
     force_difference_gain: float = 1.0e-4  # m/(N s): K_fz (about 0.1 m/s for 1000 N of error)
     force_difference_time: float = 1.0  # s: T_fz, the correction's return to the plan
     max_foot_height_difference: float = 0.04  # m: |dz| (each foot +-2 cm)
-    force_difference: bool = False  # off by default: see the module notes (turn_valve seed 0)
+    force_difference: bool = True  # see the module notes (turn_valve, step_valve)
     enabled: bool = True
 
 

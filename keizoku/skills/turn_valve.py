@@ -34,12 +34,20 @@ Sequence: check the stance (a small corrective walk if it is off), crouch (the l
 scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range), reach the pre-grasp
 stand-off and approach along the wheel axis (``manipulation.ReachGrasp``: close, tug test),
 turn, release, retract, return, regrasp ... until ``turns`` full turns are measured; then release,
-retract, stand up. A missed grasp is retried once from a fresh recognition (the target re-read),
+retract, bring the palm back to where it rested (a straight line, not a joint-space swing past the
+rim), stand up. A missed grasp is retried once from a fresh recognition (the target re-read),
 then the skill fails with the reason.
 
+A stroke never pushes on regardless: the rim's force goes through the arm into the whole body,
+and the balance control's desired ZMP does not know it. A stroke is cut short (the rim let go,
+what the hand carried counted, then the usual retract, return and regrasp) when the wrist force
+or the capture point or pelvis tilt error passes its limit (``STROKE_MAX_*``); three cut strokes
+in a row end the skill with the reason. Each stroke's record (``strokes``) keeps its peaks.
+
 The stance the skill wants is :func:`valve_stance` (:class:`ValveStance` is the same as an
-executive stance planner): 0.55 m back from the wheel centre along its axis and 0.10 m toward the
-working hand's side.
+executive stance planner): 0.48 m back from the wheel centre along its axis and 0.10 m toward the
+working hand's side (close enough that the arm reaches the lowest grip marks with its elbow bent:
+see ``STANCE_DISTANCE``).
 """
 
 from __future__ import annotations
@@ -84,7 +92,14 @@ VALVE_TUBE = 0.013  # m, rim tube radius
 GRIP_PITCH = math.radians(30.0)  # grip marks on the rim's front surface, from the top at wheel angle 0
 
 # --- the stance and the strokes ------------------------------------------------------------------
-STANCE_DISTANCE = 0.55  # m from the wheel centre back along its axis
+# m from the wheel centre back along its axis. At 0.55 m the lowest grip marks were at the arm's
+# full reach: the elbow straight (0.0-0.1 rad) at the grasp, and which way it bent as the hand
+# rose was decided by a hair. Bent backward (its +60 deg side) it reached its limit mid-stroke, the
+# arm could not follow the rim, and the held rim dragged the body (valve scene seed 0 with foot
+# force difference control on, a 0.2 deg different stance roll: 870 N at the wrist, the feet slid
+# 1.3 cm, the count ran 47 deg ahead of the wheel, 0.90 turns). At 0.48 m the elbow is bent
+# -0.9 rad at the grasp and stays on its own side; the strokes' wrist forces halve.
+STANCE_DISTANCE = 0.48
 STANCE_LATERAL = 0.10  # m toward the working hand's side
 STANCE_TOLERANCE = (0.04, math.radians(3.0))  # closer than this: no corrective walk
 MAX_CORRECTION = (0.6, math.radians(30.0))  # farther than this: not at the valve, fail
@@ -107,11 +122,26 @@ FIT_MIN_SAMPLES = 5
 # turn that was happening; a 1 cm wobble at the 0.2 m rim is ~3 deg of count error at worst).
 FIT_GAVE_WAY_RMS = 0.010  # m
 PROBE_STROKE = math.radians(30.0)  # the first stroke's first part, before the axis is fitted
+# A stroke is cut short (the rim let go, the turn counted so far, a regrasp) when the rim pushes
+# back this hard, or the body starts to go: the capture point or the pelvis tilt this far from the
+# commanded model's for STROKE_GUARD_TIME. A stiff arm's rim force acts on the whole body, and the
+# balance control's desired ZMP does not know it (door_valve seed 0: the robot fell during a
+# stroke, capture point 40 cm). Normal strokes: 30-150 N, 0.5-2 cm, < 0.5 deg.
+STROKE_MAX_FORCE = 250.0  # N at the wrist, the hand's weight removed
+STROKE_MAX_DCM_ERROR = 0.04  # m
+STROKE_MAX_TILT_ERROR = math.radians(1.5)
+STROKE_GUARD_TIME = 0.06  # s: over a limit this long (a regrasp's contact jolt is shorter)
+MAX_CUT_STROKES = 3  # cut strokes in a row before the skill gives up
 CROUCH_S = 2.2  # s for the "crouch" posture (CoM down 0.18 m at 0.1 m/s)
 STAND_S = 2.0
 RELEASE_S = 0.25
 RETRACT_S = 0.6
 FINAL_STANDOFF = 0.15  # m: last retract before the arm goes back to rest
+# s: from the last retract the palm goes back along a straight line (base frame) to where it was
+# at rest before the skill, and only then does the arm go to its rest posture: a joint-space swing
+# from a reach across the wheel went through the rim (a 1300 N blow and a fall, valve scene
+# seed 1 with a recognition 10 cm high, after the missed grasps).
+UNREACH_S = 1.2
 
 
 @dataclass(frozen=True)
@@ -218,6 +248,12 @@ class TurnValveBehaviour(SkillBehaviour):
         self._halting: str | None = None
         self._probe = False
         self._T_stroke: np.ndarray | None = None
+        self._cut: str | None = None  # why the current stroke was cut short
+        self._over_since: float | None = None
+        self._peak = (0.0, 0.0, 0.0)  # this stroke's max wrist force [N], DCM error [m], tilt error [rad]
+        self.cuts_in_row = 0
+        self._T_rest_palm: np.ndarray | None = None  # base frame, before the reach
+        self._then = "stand"
 
     # --- helpers ---------------------------------------------------------------------------------
     @property
@@ -307,6 +343,7 @@ class TurnValveBehaviour(SkillBehaviour):
         if self.params["turns"] <= 0:
             return self.fail(f"turns must be > 0, got {self.params['turns']}")
         timeout = self.params["timeout"]
+        self._T_rest_palm = self.controller.palm_pose(self.side, "base")
         self._deadline = self.now + (timeout if timeout > 0 else 40.0 + 45.0 * self.params["turns"])
         why = self._locate()
         if why:
@@ -418,8 +455,34 @@ class TurnValveBehaviour(SkillBehaviour):
         self._samples = [self.controller.measured_palm_pose(self.side)[:3, 3]]
         self._moments = []
         self._slipped = False
+        self._cut = None
+        self._over_since = None
+        self._peak = (0.0, 0.0, 0.0)
         self._enter("turn")
         return Status.RUNNING
+
+    def _guard(self) -> str | None:
+        """Why the stroke must stop now (the rim's force or the body's balance), or None."""
+        c = self.controller
+        force = float(np.linalg.norm(c.wrist_wrench(self.side)[:3]))
+        status = c.status
+        m = getattr(status, "measured", None)
+        dcm = float(np.hypot(*m.dcm_error)) if m is not None else 0.0
+        tilt = float(np.hypot(*m.tilt_error)) if m is not None else 0.0
+        self._peak = (max(self._peak[0], force), max(self._peak[1], dcm), max(self._peak[2], tilt))
+        why = None
+        if force > STROKE_MAX_FORCE:
+            why = f"the rim pushed back {force:.0f} N (> {STROKE_MAX_FORCE:.0f} N)"
+        elif dcm > STROKE_MAX_DCM_ERROR:
+            why = f"the capture point moved {100 * dcm:.1f} cm (> {100 * STROKE_MAX_DCM_ERROR:.0f} cm)"
+        elif tilt > STROKE_MAX_TILT_ERROR:
+            why = f"the pelvis tilted {math.degrees(tilt):.1f} deg (> {math.degrees(STROKE_MAX_TILT_ERROR):.1f} deg)"
+        if why is None:
+            self._over_since = None
+            return None
+        if self._over_since is None:
+            self._over_since = self.now
+        return why if self.now - self._over_since >= STROKE_GUARD_TIME else None
 
     def _stage_turn(self) -> Status:
         c = self.controller
@@ -433,13 +496,21 @@ class TurnValveBehaviour(SkillBehaviour):
             self._moments.append(-self.sign * m)  # the rim resists: a moment against the motion
         else:
             self._slipped = True
-        if not c.hand_done(self.side):
+        if self._cut is None and not self._slipped:
+            self._cut = self._guard()
+            if self._cut is not None:
+                # Stop pushing: hold the palm where it is commanded now and let go of the rim.
+                self.log.info("%s: stroke %d cut short: %s", self.name, len(self.strokes) + 1, self._cut)
+                c.move_hand(self.side, c.palm_pose(self.side, "gait"), RELEASE_S)
+        if self._cut is None and not c.hand_done(self.side):
             return Status.RUNNING
         achieved = self._last_held - self._a0  # signed, CCW positive
-        refined = self._refine_centre()
+        read = achieved  # from the palm's orientation
+        # A cut stroke's arc is not fitted: the body, not only the rim, moved the hand.
+        refined = self._refine_centre() if self._cut is None else None
         if refined is not None:
             achieved = refined
-        elif self.centre_fits and self.centre_fits[-1]["rms_mm"] > 1000 * FIT_GAVE_WAY_RMS:
+        elif self._cut is None and self.centre_fits and self.centre_fits[-1]["rms_mm"] > 1000 * FIT_GAVE_WAY_RMS:
             # The held palm's path was no circle: the body gave way under the push (a foot slid or
             # rocked), so neither the measured nor the commanded sweep says what the rim did.
             c.release(self.side)
@@ -451,15 +522,27 @@ class TurnValveBehaviour(SkillBehaviour):
         carried = resist >= MIN_RESIST_MOMENT
         counted = self.sign * achieved if carried else 0.0
         self.strokes.append({"commanded_deg": math.degrees(self._stroke_cmd), "achieved_deg": math.degrees(achieved),
-                             "resist_nm": resist, "held": not self._slipped, "counted_deg": math.degrees(counted)})
+                             "resist_nm": resist, "held": not self._slipped, "counted_deg": math.degrees(counted),
+                             "max_force_n": self._peak[0], "max_dcm_cm": 100 * self._peak[1],
+                             "max_tilt_deg": math.degrees(self._peak[2]), "cut": self._cut,
+                             "read_deg": math.degrees(read)})
         self.log.info("%s: stroke %d commanded %.1f deg, hand swept %.1f deg, rim resisted %.2f N m%s",
                       self.name, len(self.strokes), math.degrees(self._stroke_cmd), math.degrees(achieved), resist,
                       "" if carried else " (not counted)")
         if carried:
             self.turned += counted
             self.wheel_angle += achieved
-            if not self._slipped:
+            if not self._slipped and self._cut is None:
                 self._lag = max(0.0, abs(self._stroke_cmd) - abs(achieved))
+        if self._cut is not None:
+            c.release(self.side)
+            self.cuts_in_row += 1
+            self._stroke_cmd = achieved  # the retract and the return start from where the hand let go
+            self._enter("release")
+            if self.cuts_in_row >= MAX_CUT_STROKES:
+                return self._abandon(f"{MAX_CUT_STROKES} strokes in a row cut short, the last as {self._cut}")
+            return Status.RUNNING
+        self.cuts_in_row = 0
         if self._probe and carried and not self._slipped and c.hand_state(self.side) == "holding":
             # Go on in the same grasp from where the palm really is, about the refined centre.
             T_palm = c.measured_palm_pose(self.side)
@@ -556,9 +639,24 @@ class TurnValveBehaviour(SkillBehaviour):
     def _stage_finish(self) -> Status:
         if not self.controller.hand_done(self.side):
             return Status.RUNNING
+        return self._unreach("stand")
+
+    def _unreach(self, then: str) -> Status:
+        """Palm back to its pose at rest (base frame, straight line), then stage ``then``."""
+        self.controller.release(self.side)
+        self.controller.set_hand_impedance(self.side, False)
+        if self._T_rest_palm is not None:
+            self.controller.move_hand(self.side, self._T_rest_palm, UNREACH_S, frame="base")
+        self._then = then
+        self._enter("unreach")
+        return Status.RUNNING
+
+    def _stage_unreach(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
         self._rest_arm()
         self.controller.go_to_posture("stand")
-        self._enter("stand")
+        self._enter(self._then)
         return Status.RUNNING
 
     def _stage_stand(self) -> Status:
@@ -585,10 +683,7 @@ class TurnValveBehaviour(SkillBehaviour):
     def _stage_abandon(self) -> Status:
         if not self.controller.hand_done(self.side):
             return Status.RUNNING
-        self._rest_arm()
-        self.controller.go_to_posture("stand")
-        self._enter("failing")
-        return Status.RUNNING
+        return self._unreach("failing")
 
     def _rest_arm(self) -> None:
         self.controller.release(self.side)
@@ -613,6 +708,13 @@ class TurnValveBehaviour(SkillBehaviour):
     def at_rest(self) -> bool:
         c = self.controller
         if getattr(self, "_halting", None) == "retract":
+            if not c.hand_done(self.side):
+                return False
+            self._halting = "unreach"
+            if self._T_rest_palm is not None:
+                c.set_hand_impedance(self.side, False)
+                c.move_hand(self.side, self._T_rest_palm, UNREACH_S, frame="base")
+        if getattr(self, "_halting", None) == "unreach":
             if not c.hand_done(self.side):
                 return False
             self._halting = "rest"
