@@ -378,10 +378,12 @@ def _cull_groups(carried: np.ndarray) -> np.ndarray:
 class _ShapeBounds:
     """Axis-aligned bounds of one batch's shapes at three levels, for :func:`_inside_pairs`.
 
-    ``lo``/``hi``: (S, k, 3) per shape; ``glo``/``ghi``: (S, G, 3) per cull group of consecutive
+    ``lo``/``hi``: (S, k, 3) per shape; ``glo``/``ghi``: (3, G, S) per cull group of consecutive
     shapes (``start``, ``size``: (G,) where each group lies on the shape axis); ``ulo``/``uhi``:
     (S, 3) per scan. Absent shapes (negative half extents) are left out of the group and scan
-    bounds (an all-absent group has an empty box: +inf / -inf).
+    bounds (an all-absent group has an empty box: +inf / -inf). The group bounds are axis-major
+    with scans last: gathered per candidate point, every comparison then runs along the points
+    (long loops, not 3- or G-element ones).
     """
 
     lo: np.ndarray
@@ -411,17 +413,16 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     carried = np.zeros(c, dtype=bool)
     if c == 0:
         return inside, carried
-    # (c, 3, G) bounds of each candidate's own scan's groups: axis-major, so each comparison runs
-    # over contiguous (c, G) planes.
-    L = np.ascontiguousarray(b.glo.transpose(0, 2, 1))[sc]
-    H = np.ascontiguousarray(b.ghi.transpose(0, 2, 1))[sc]
-    pair = p[:, 0, None] >= L[:, 0]
-    pair &= p[:, 0, None] <= H[:, 0]
-    pair &= p[:, 1, None] >= L[:, 1]
-    pair &= p[:, 1, None] <= H[:, 1]
-    pair &= p[:, 2, None] >= L[:, 2]
-    pair &= p[:, 2, None] <= H[:, 2]
-    pc, pg = np.nonzero(pair)
+    pt = np.ascontiguousarray(p.T)  # (3, c)
+    L = np.take(b.glo, sc, axis=2)  # (3, G, c): each candidate's own scan's group bounds
+    H = np.take(b.ghi, sc, axis=2)
+    pair = pt[0] >= L[0]
+    pair &= pt[0] <= H[0]
+    pair &= pt[1] >= L[1]
+    pair &= pt[1] <= H[1]
+    pair &= pt[2] >= L[2]
+    pair &= pt[2] <= H[2]
+    pg, pc = np.nonzero(pair)
     if pc.size == 0:
         return inside, carried
     # Each (point, group) pair becomes (point, shape) pairs for the group's members.
@@ -431,12 +432,18 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     pk = b.start[pg][rep] + (np.arange(rep.size) - first[rep])
     pc = pc[rep]
     ps = sc[pc]
-    q = p[pc]
-    ok = np.all((q >= b.lo[ps, pk]) & (q <= b.hi[ps, pk]), axis=1)
+    q = pt[:, pc]
+    L, H = b.lo[ps, pk].T, b.hi[ps, pk].T  # (3, pairs) views
+    ok = q[0] >= L[0]
+    ok &= q[0] <= H[0]
+    ok &= q[1] >= L[1]
+    ok &= q[1] <= H[1]
+    ok &= q[2] >= L[2]
+    ok &= q[2] <= H[2]
     pc, pk, ps = pc[ok], pk[ok], ps[ok]
     if pc.size == 0:
         return inside, carried
-    d = q[ok] - shapes.centres[ps, pk]
+    d = p[pc] - shapes.centres[ps, pk]
     local = np.einsum("pj,pji->pi", d, shapes.rotations[ps, pk])  # R^T d
     h = shapes.half[ps, pk]
     a = np.abs(local)
@@ -457,7 +464,9 @@ def _union_bounds(shapes: BodyShapes) -> _ShapeBounds:
     glo = np.minimum.reduceat(np.where(present, lo, np.inf), start, axis=1)
     ghi = np.maximum.reduceat(np.where(present, hi, -np.inf), start, axis=1)
     size = np.diff(np.append(start, lo.shape[1]))
-    return _ShapeBounds(lo, hi, glo, ghi, start, size, glo.min(axis=1), ghi.max(axis=1))
+    t = (2, 1, 0)
+    return _ShapeBounds(lo, hi, np.ascontiguousarray(glo.transpose(t)), np.ascontiguousarray(ghi.transpose(t)),
+                        start, size, glo.min(axis=1), ghi.max(axis=1))
 
 
 def inside_shapes(points: np.ndarray, scan_index: np.ndarray, shapes: BodyShapes) -> tuple[np.ndarray, np.ndarray]:
@@ -540,6 +549,8 @@ class RobotKinematics:
             B[j] = P[j, :3, :3] @ K @ K
             depth[j] = depth[model.parents[j]] + 1
         self._P, self._A, self._B = P, A, B
+        self._A9 = np.ascontiguousarray(A[2:].reshape(J - 2, 9).T)  # (9, J-2), movable joints
+        self._B9 = np.ascontiguousarray(B[2:].reshape(J - 2, 9).T)
         self._parents = np.array(model.parents, dtype=int)
         self._levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
         self._movable = np.arange(2, J)
@@ -596,10 +607,12 @@ class RobotKinematics:
         q_batch = np.atleast_2d(np.asarray(q_batch, dtype=float))
         S, J = q_batch.shape[0], len(self._P)
         q = q_batch[:, self._col[self._movable]]  # (S, J-2)
-        s, c = np.sin(q)[..., None, None], (1.0 - np.cos(q))[..., None, None]
+        s, c = np.sin(q), 1.0 - np.cos(q)
         local = np.broadcast_to(self._P[self._movable], (S, J - 2, 4, 4)).copy()
-        # Rodrigues about the joint's unit axis, premultiplied by the joint placement's rotation.
-        local[:, :, :3, :3] += s * self._A[self._movable] + c * self._B[self._movable]
+        # Rodrigues about the joint's unit axis, premultiplied by the joint placement's rotation,
+        # computed entry-major ((9, S, J-2): loops along the joints, not 3-element rows).
+        rot = s * self._A9[:, None] + c * self._B9[:, None]
+        local[:, :, :3, :3] += rot.transpose(1, 2, 0).reshape(S, J - 2, 3, 3)
         T = np.empty((S, J, 4, 4))
         T[:, :2] = np.eye(4)
         if T_base is not None:
@@ -624,13 +637,15 @@ class RobotKinematics:
             margin: inflation [m].
             carried: per posture, the carried object or None (None: nothing carried anywhere).
         """
-        S = joint_T.shape[0]
-        T = np.matmul(joint_T[:, self._shape_joint], self._shape_T)  # (S, L, 4, 4)
-        L = T.shape[1]
+        S, L = joint_T.shape[0], len(self._shape_joint)
+        # One (3S, 4) x (4, 4) product per shape (its constant offset from its joint) instead of
+        # S*L 4 x 4 ones: the top three rows of joint pose x offset, per shape and scan.
+        a = np.ascontiguousarray(joint_T[:, self._shape_joint, :3].transpose(1, 0, 2, 3)).reshape(L, 3 * S, 4)
+        T = np.matmul(a, self._shape_T).reshape(L, S, 3, 4).transpose(1, 0, 2, 3)  # (S, L, 3, 4)
         centres = np.empty((S, L + 1, 3))
         rot = np.empty((S, L + 1, 3, 3))
         half = np.empty((S, L + 1, 3))
-        centres[:, :L], rot[:, :L] = T[:, :, :3, 3], T[:, :, :3, :3]
+        centres[:, :L], rot[:, :L] = T[..., 3], T[..., :3]
         half[:, :L] = self._shape_half + margin
         centres[:, L], rot[:, L], half[:, L] = 0.0, np.eye(3), -1.0  # the empty carried slot
         for i, obj in enumerate(carried or ()):
@@ -682,7 +697,8 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
         z_max: optional (S,) height above which a scan's returns are dropped (``above_map``).
 
     Returns:
-        ``(points, scan_index, dropped)``: (m, 3) points, the scan each came from, and drop counts
+        ``(points, scan_index, dropped)``: (m, 3) points (column-major: the transpose of a
+        (3, m) array), the scan each came from, and drop counts
         by reason (``no_return``, ``inf``, ``below_min``, ``above_max``, ``self``,
         ``carried_object``, ``above_map``).
     """
@@ -744,10 +760,12 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
                 keep = ok.copy()
                 keep.reshape(-1)[cand[ins]] = False
     flat = np.flatnonzero(keep)
-    pts = np.empty((flat.size, 3))
+    pts = np.empty((3, flat.size))
     for i, a in enumerate((X, Y, Z)):
-        pts[:, i] = np.take(a, flat)
-    return pts, flat // n, dropped
+        pts[i] = np.take(a, flat)
+    # (m, 3) as a view of (3, m): the compaction writes rows, and the voxel and heightmap
+    # insertions read whole coordinates contiguously.
+    return pts.T, flat // n, dropped
 
 
 def place_scan(scan: LidarScan, q_joints: np.ndarray, T_odom_base: np.ndarray, model: RobotKinematics,
@@ -1154,10 +1172,10 @@ class VoxelMap:
 
     def _drop_spare(self) -> None:
         # The state and last-seen arrays of the snapshot before the newest (see _unshare), and the
-        # slots written into the current ones since the two pairs last agreed.
+        # writes into the current ones since the two pairs last agreed: (slots, states, stamp).
         self._spare: np.ndarray | None = None
         self._spare_seen: np.ndarray | None = None
-        self._dirty: list[np.ndarray] = []
+        self._dirty: list[tuple[np.ndarray, np.ndarray, float]] = []
         self._dirty_n = 0
 
     def _unshare(self) -> None:
@@ -1166,7 +1184,7 @@ class VoxelMap:
         Copy-on-write by ping-pong: the builder keeps the state and last-seen arrays of the
         snapshot before the newest one. Once no snapshot holds them any more (their reference
         counts say only this map does; the world keeps one ``map`` value), they are brought up to
-        date by copying just the slots written since (one revolution's voxels, ~20k) and become
+        date by replaying the writes since (one revolution's voxels, ~20k) and become
         the current arrays again, instead of copying all of them (2 x 4 B x 1.6 M voxels per
         revolution). If a reader still holds them (a plane worker, a checkpoint being written, a
         test), both are copied whole.
@@ -1176,10 +1194,11 @@ class VoxelMap:
         if (spare is not None and spare_seen is not None and spare.size == self._state.size
                 and sys.getrefcount(spare) <= 3 and sys.getrefcount(spare_seen) <= 3):
             del spare, spare_seen
-            if self._dirty:
-                d = np.concatenate(self._dirty) if len(self._dirty) > 1 else self._dirty[0]
-                self._spare[d] = self._state[d]
-                self._spare_seen[d] = self._seen[d]
+            # Replay the writes in order (the last one of a slot wins, as it did in the current
+            # arrays): scatters of the values kept, no gathers from the current arrays.
+            for slots, states, stamp in self._dirty:
+                self._spare[slots] = states
+                self._spare_seen[slots] = stamp
             self._spare, self._state = self._state, self._spare
             self._spare_seen, self._seen = self._seen, self._spare_seen
         else:
@@ -1281,10 +1300,11 @@ class VoxelMap:
         packed[:, 3] = total
         if self._shared:  # copy-on-write: a snapshot holds the current state and stamps
             self._unshare()
-        self._state[uniq] = packed.view(np.uint32).reshape(-1)
+        states = packed.view(np.uint32).reshape(-1)
+        self._state[uniq] = states
         self._seen[uniq] = stamp
         if self._spare is not None:  # remember what the spares lack (bounded: else forget them)
-            self._dirty.append(uniq)
+            self._dirty.append((uniq, states, stamp))
             self._dirty_n += uniq.size
             if self._dirty_n > self.n // 4:
                 self._drop_spare()
@@ -1510,6 +1530,9 @@ class HeightGrid:
     Cells are only updated inside the window: what is seen farther away comes in as the robot
     gets there (within 4 m it re-observes a cell every revolution or two).
     """
+
+    _spare: tuple[np.ndarray, ...] | None = None  # class defaults: grids pickled before copy-on-write
+    _shared = False
 
     def __init__(self, resolution: float = 0.02, size: float = 8.0, band: float = 0.05,
                  recentre_distance: float = 1.5, tile: float = 1.0, max_tiles: int = 1600):
