@@ -549,11 +549,19 @@ class RobotKinematics:
             B[j] = P[j, :3, :3] @ K @ K
             depth[j] = depth[model.parents[j]] + 1
         self._P, self._A, self._B = P, A, B
-        self._A9 = np.ascontiguousarray(A[2:].reshape(J - 2, 9).T)  # (9, J-2), movable joints
-        self._B9 = np.ascontiguousarray(B[2:].reshape(J - 2, 9).T)
         self._parents = np.array(model.parents, dtype=int)
         self._levels = [np.flatnonzero(depth == d) for d in range(1, depth.max() + 1)]
-        self._movable = np.arange(2, J)
+        # Level order of the movable joints for joint_poses: position in it of each joint id.
+        order = np.concatenate(self._levels) if self._levels else np.zeros(0, int)
+        self._lv_index = np.arange(J)
+        self._lv_index[order] = np.arange(2, J)
+        self._lv_col = self._col[order]
+        self._lv_P = P[order]
+        self._lv_A9 = np.ascontiguousarray(A[order].reshape(-1, 9).T)  # (9, J-2)
+        self._lv_B9 = np.ascontiguousarray(B[order].reshape(-1, 9).T)
+        ends = np.cumsum([2] + [len(lv) for lv in self._levels])
+        self._lv_slices = [(int(ends[i]), int(ends[i + 1]), self._lv_index[self._parents[lv]])
+                           for i, lv in enumerate(self._levels)]
         # Link shapes: constant transforms from their parent joint's frame.
         rows, parents = [], []
         for link in links:
@@ -606,21 +614,22 @@ class RobotKinematics:
         """
         q_batch = np.atleast_2d(np.asarray(q_batch, dtype=float))
         S, J = q_batch.shape[0], len(self._P)
-        q = q_batch[:, self._col[self._movable]]  # (S, J-2)
+        # Worked in level order (the joints of each tree level contiguous, after the universe and
+        # the root), so each level is one product into a slice; reordered by joint id at the end.
+        q = q_batch[:, self._lv_col]  # (S, J-2)
         s, c = np.sin(q), 1.0 - np.cos(q)
-        local = np.broadcast_to(self._P[self._movable], (S, J - 2, 4, 4)).copy()
+        local = np.broadcast_to(self._lv_P, (S, J - 2, 4, 4)).copy()
         # Rodrigues about the joint's unit axis, premultiplied by the joint placement's rotation,
         # computed entry-major ((9, S, J-2): loops along the joints, not 3-element rows).
-        rot = s * self._A9[:, None] + c * self._B9[:, None]
+        rot = s * self._lv_A9[:, None] + c * self._lv_B9[:, None]
         local[:, :, :3, :3] += rot.transpose(1, 2, 0).reshape(S, J - 2, 3, 3)
         T = np.empty((S, J, 4, 4))
         T[:, :2] = np.eye(4)
         if T_base is not None:
             T[:, :2] = np.asarray(T_base, dtype=float)[:, None]
-        T[:, 2:] = local
-        for lv in self._levels:  # children after parents; the root (id 1) is base_link (or T_base)
-            T[:, lv] = np.matmul(T[:, self._parents[lv]], local[:, lv - 2])
-        return T
+        for a, b, parents in self._lv_slices:  # children after parents; the root is base_link (or T_base)
+            np.matmul(T[:, parents], local[:, a - 2:b - 2], out=T[:, a:b])
+        return T[:, self._lv_index]
 
     def frames_from(self, joint_T: np.ndarray, name: str) -> np.ndarray:
         """(S, 4, 4) pose of a frame from joint poses (in whatever frame ``joint_T`` is)."""
@@ -738,10 +747,21 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
     keep = ok
     if shapes is not None and shapes.half.shape[1]:
         bounds = _union_bounds(shapes)
-        ulo = (bounds.ulo - along_beam).astype(np.float32)
-        uhi = (bounds.uhi + along_beam).astype(np.float32)
-        cand = np.flatnonzero(ok & (X >= ulo[:, 0, None]) & (X <= uhi[:, 0, None]) & (Y >= ulo[:, 1, None])
-                              & (Y <= uhi[:, 1, None]) & (Z >= ulo[:, 2, None]) & (Z <= uhi[:, 2, None]))
+        blo, bhi = bounds.ulo - along_beam, bounds.uhi + along_beam
+        # A return farther from its lidar than the farthest corner of its scan's robot box is
+        # outside the box: a range test on the (S, n) ranges culls what six coordinate
+        # comparisons did, and those run on the few returns left. The margin covers the float32
+        # coordinates' rounding (~1e-7 of their magnitude), so the candidates are the same.
+        origin = T_odom_lidar[:, :3, 3]
+        reach = np.sqrt(np.sum(np.maximum(np.abs(blo - origin), np.abs(bhi - origin)) ** 2, axis=1))
+        reach += 1e-3 + 1e-6 * (np.abs(origin).max(axis=1) + reach)
+        with np.errstate(invalid="ignore"):
+            near = np.flatnonzero(ok & (r <= reach[:, None]))
+        ulo, uhi = blo.astype(np.float32), bhi.astype(np.float32)
+        sn = near // n
+        xn, yn, zn = np.take(X, near), np.take(Y, near), np.take(Z, near)
+        cand = near[(xn >= ulo[sn, 0]) & (xn <= uhi[sn, 0]) & (yn >= ulo[sn, 1]) & (yn <= uhi[sn, 1])
+                    & (zn >= ulo[sn, 2]) & (zn <= uhi[sn, 2])]
         if cand.size:
             sc = cand // n
             p = np.stack([np.take(X, cand), np.take(Y, cand), np.take(Z, cand)], axis=1).astype(float)
@@ -1556,18 +1576,18 @@ class HeightGrid:
         self._drop_spare()
 
     def _drop_spare(self) -> None:
-        # The arrays of the snapshot before the newest (see _unshare), and the cells written into
-        # the current ones since the two sets last agreed.
+        # The arrays of the snapshot before the newest (see _unshare), and the writes into the
+        # current ones since the two sets last agreed: (cells, mean, m2, samples, count).
         self._spare: tuple[np.ndarray, ...] | None = None
-        self._dirty: list[np.ndarray] = []
+        self._dirty: list[tuple[np.ndarray, ...]] = []
         self._dirty_n = 0
 
     def _unshare(self) -> None:
         """Make the cell arrays writable without touching what a published snapshot holds.
 
         Copy-on-write by ping-pong, as :meth:`VoxelMap._unshare`: the arrays of the snapshot before
-        the newest, once nobody else holds them, are brought up to date by copying the cells
-        written since (a revolution's ~9k of 160k) and written into next; if a reader still holds
+        the newest, once nobody else holds them, are brought up to date by replaying the cell writes
+        since (a revolution's ~9k of 160k) and written into next; if a reader still holds
         them (a planner keeping a heightmap), the four arrays are copied whole.
         """
         arrays = (self.mean, self.m2, self.samples, self.count)
@@ -1579,11 +1599,9 @@ class HeightGrid:
                     free = False
             del a
         if free:
-            if self._dirty:
-                d = np.concatenate(self._dirty) if len(self._dirty) > 1 else self._dirty[0]
-                for dst, src in zip(spare, arrays):
-                    dst.reshape(-1)[d] = src.reshape(-1)[d]
-                del dst, src
+            for cells, *values in self._dirty:  # replayed in order: the last write of a cell wins
+                for dst, v in zip(spare, values):
+                    dst.reshape(-1)[cells] = v
             self.mean, self.m2, self.samples, self.count = spare
         else:
             self.mean, self.m2, self.samples, self.count = (a.copy() for a in arrays)
@@ -1696,7 +1714,9 @@ class HeightGrid:
         if self._shared:  # copy-on-write: a snapshot holds the current arrays
             self._unshare()
         flat_mean, flat_m2, flat_n = self.mean.reshape(-1), self.m2.reshape(-1), self.samples.reshape(-1)
-        self.count.reshape(-1)[uniq] += np.bincount(g, minlength=k).astype(np.int32)
+        flat_count = self.count.reshape(-1)
+        count = flat_count[uniq] + np.bincount(g, minlength=k).astype(np.int32)
+        flat_count[uniq] = count
         na = flat_n[uniq].astype(float)
         ma = flat_mean[uniq].astype(float)
         m2a = flat_m2[uniq].astype(float)
@@ -1716,7 +1736,7 @@ class HeightGrid:
         flat_m2[uniq] = m2
         flat_n[uniq] = n
         if self._spare is not None:  # remember what the spare lacks (bounded: else forget it)
-            self._dirty.append(uniq)
+            self._dirty.append((uniq, mean, m2, n, count))
             self._dirty_n += uniq.size
             if self._dirty_n > n_side * n_side // 4:
                 self._drop_spare()
@@ -1751,15 +1771,19 @@ class HeightGrid:
 
 def _shift(a: np.ndarray, drow: int, dcol: int, fill: Any) -> np.ndarray:
     """``a`` re-indexed so new[r, c] = old[r + drow, c + dcol] (uncovered cells set to ``fill``)."""
-    out = np.full_like(a, fill)
     h, w = a.shape
     if abs(drow) >= h or abs(dcol) >= w:
-        return out
+        return np.full_like(a, fill)
+    out = np.empty_like(a)  # one pass: the copied block, then only the uncovered bands are filled
     src_r = slice(max(drow, 0), h + min(drow, 0))
     dst_r = slice(max(-drow, 0), h + min(-drow, 0))
     src_c = slice(max(dcol, 0), w + min(dcol, 0))
     dst_c = slice(max(-dcol, 0), w + min(-dcol, 0))
     out[dst_r, dst_c] = a[src_r, src_c]
+    out[: dst_r.start] = fill
+    out[dst_r.stop:] = fill
+    out[dst_r, : dst_c.start] = fill
+    out[dst_r, dst_c.stop:] = fill
     return out
 
 
