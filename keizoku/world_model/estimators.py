@@ -173,6 +173,7 @@ class MapBuilder(Estimator):
         self.poses = PoseHistory(span=2.0)
         self._batch_stamp = -math.inf
         self._pose_version = -1
+        self._odom_from_map: tuple[int, np.ndarray] | None = None  # (odom_correction version, its inverse)
         self._last_scan_stamp = -math.inf
         self._last_spin: float | None = None
         self._pending: list[tuple[LidarScan, np.ndarray]] = []
@@ -223,9 +224,12 @@ class MapBuilder(Estimator):
         self._pose_version = entry.version
         est = entry.value
         T = est.matrix() if isinstance(est, PoseEstimate) else np.asarray(est, dtype=float)
-        corr = world.value("odom_correction")
-        if corr is not None:
-            T = invert_transform(np.asarray(corr, dtype=float)) @ T
+        corr = world.get("odom_correction")
+        if corr is not None and corr.value is not None:
+            if self._odom_from_map is None or self._odom_from_map[0] != corr.version:
+                # Inverted when it changes (each SLAM match), not every tick.
+                self._odom_from_map = (corr.version, invert_transform(np.asarray(corr.value, dtype=float)))
+            T = self._odom_from_map[1] @ T
         if entry.stamp < self.poses.newest:
             # The clock went back (a new backend after a resume: the restored entry carries the
             # old run's stamp): start the history afresh instead of refusing every new pose.

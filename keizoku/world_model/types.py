@@ -58,11 +58,18 @@ def matrix_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
 
 
 def pose6_to_matrix(mean: np.ndarray) -> np.ndarray:
-    """4x4 homogeneous transform of a ``(x, y, z, roll, pitch, yaw)`` pose."""
-    T = np.eye(4)
-    T[:3, :3] = rpy_to_matrix(float(mean[3]), float(mean[4]), float(mean[5]))
-    T[:3, 3] = mean[:3]
-    return T
+    """4x4 homogeneous transform of a ``(x, y, z, roll, pitch, yaw)`` pose.
+
+    The entries of :func:`rpy_to_matrix`, built in one array call: the map builder and the
+    localization convert a pose every control tick, and three numpy assignments cost ~5x this."""
+    x, y, z, roll, pitch, yaw = np.asarray(mean, dtype=float).tolist()
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, x],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, y],
+                     [-sp, cp * sr, cp * cr, z],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def matrix_to_pose6(T: np.ndarray) -> np.ndarray:
