@@ -162,7 +162,7 @@ def test_arc_and_angle_helpers():
     assert np.allclose(standoff(T, 0.1)[:3, 3], T[:3, 3] - 0.1 * T[:3, 2])
     assert sensor_in_palm("right") == pytest.approx((-0.07, 0.0, -0.045), abs=1e-5)
     x, y, yaw = valve_stance((2.0, 0.5, 0.0, 0.0, 0.0, math.pi / 2), "right")
-    assert (x, y, yaw) == pytest.approx((2.10, 0.02, math.pi / 2))  # 0.48 m back, 0.10 m to the right
+    assert (x, y, yaw) == pytest.approx((2.10, 0.0, math.pi / 2))  # 0.50 m back, 0.10 m to the right
 
 
 # --- on the simulator (slow) ----------------------------------------------------------------------

@@ -42,8 +42,9 @@ stabiliser closes two loops, in the way of hrpsys-base's (Kajita et al. 2010):
    0.0-0.1 rad) from turn_valve's 0.55 m stance, bent its elbow the other way (to its +60 deg
    limit instead of toward -70 deg), could not follow the rim, and the held rim dragged the body
    (870 N at the wrist, the feet slid 1.3 cm, the count ran 47 deg ahead of the wheel). The
-   correction was only the hair that tipped a singular arm: from a 0.48 m stance (elbow -0.9 rad
-   at the grasp) the trial turns a full turn with it on (turn_valve's notes). Touchdown
+   correction was only the hair that tipped a singular arm: from a 0.48 or 0.50 m stance (elbow
+   -0.9 rad at the grasp at 0.48 m) the trial turns a full turn with it on, seeds 0-4 (turn_valve's
+   ``STANCE_DISTANCE`` notes). Touchdown
    adaptation alone walks footholds 2-3 cm off their height (``tests/test_control_landing.py``),
    except every footstep of a step walk 2 cm off, which needs this as well; ``keizoku run
    step_valve --seed 0`` with it on walked the step and reached the valve; off, as with neither

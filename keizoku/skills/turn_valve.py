@@ -45,7 +45,7 @@ or the capture point or pelvis tilt error passes its limit (``STROKE_MAX_*``); t
 in a row end the skill with the reason. Each stroke's record (``strokes``) keeps its peaks.
 
 The stance the skill wants is :func:`valve_stance` (:class:`ValveStance` is the same as an
-executive stance planner): 0.48 m back from the wheel centre along its axis and 0.10 m toward the
+executive stance planner): 0.50 m back from the wheel centre along its axis and 0.10 m toward the
 working hand's side (close enough that the arm reaches the lowest grip marks with its elbow bent:
 see ``STANCE_DISTANCE``).
 """
@@ -97,11 +97,17 @@ GRIP_PITCH = math.radians(30.0)  # grip marks on the rim's front surface, from t
 # rose was decided by a hair. Bent backward (its +60 deg side) it reached its limit mid-stroke, the
 # arm could not follow the rim, and the held rim dragged the body (valve scene seed 0 with foot
 # force difference control on, a 0.2 deg different stance roll: 870 N at the wrist, the feet slid
-# 1.3 cm, the count ran 47 deg ahead of the wheel, 0.90 turns). At 0.48 m the elbow is bent
-# -0.9 rad at the grasp and stays on its own side; the strokes' wrist forces halve.
-STANCE_DISTANCE = 0.48
+# 1.3 cm, the count ran 47 deg ahead of the wheel, 0.90 turns). Closer, the wrist's three joints
+# reach their limits instead: at 0.45 m (valve scene seeds 1 and 2 of 0-4) the rim pushed back
+# 260-320 N and the strokes were cut or the grasp missed. 0.48 m and 0.51 m turned a full turn on
+# all of seeds 0-4 (elbow -0.9 rad at the grasp at 0.48 m, wrist forces 30-130 N); 0.50 m is
+# between them, and the tolerance below keeps the stance within 2 cm of it.
+STANCE_DISTANCE = 0.50
 STANCE_LATERAL = 0.10  # m toward the working hand's side
-STANCE_TOLERANCE = (0.04, math.radians(3.0))  # closer than this: no corrective walk
+# Closer than this: no corrective walk. The arm's good workspace is only a few cm deep (above):
+# 3 cm off sideways or forward, the highest wheel of the valve scene (seed 2, 1.19 m) was missed.
+STANCE_TOLERANCE = (0.02, math.radians(2.0))
+STANCE_ACCEPT = (0.04, math.radians(3.0))  # after the corrective walks, still good enough to try
 MAX_CORRECTION = (0.6, math.radians(30.0))  # farther than this: not at the valve, fail
 # Rim angles (target frame, from the top toward the robot's left = counter-clockwise as the robot
 # sees the wheel) that one hand's stroke spans: the right hand works the right half of the rim.
@@ -356,6 +362,10 @@ class TurnValveBehaviour(SkillBehaviour):
     def _check_stance(self) -> Status:
         d, a, goal = self._stance_error()
         if d <= STANCE_TOLERANCE[0] and a <= STANCE_TOLERANCE[1]:
+            self.controller.go_to_posture("crouch")
+            self._enter("crouch")
+            return Status.RUNNING
+        if self.walks >= 2 and d <= STANCE_ACCEPT[0] and a <= STANCE_ACCEPT[1]:
             self.controller.go_to_posture("crouch")
             self._enter("crouch")
             return Status.RUNNING
