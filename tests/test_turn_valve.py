@@ -161,8 +161,13 @@ def test_arc_and_angle_helpers():
     assert angles[-1] == pytest.approx(math.radians(400.0))  # unwrapped past a full turn (Eq. 5.1's n)
     assert np.allclose(standoff(T, 0.1)[:3, 3], T[:3, 3] - 0.1 * T[:3, 2])
     assert sensor_in_palm("right") == pytest.approx((-0.07, 0.0, -0.045), abs=1e-5)
-    x, y, yaw = valve_stance((2.0, 0.5, 0.0, 0.0, 0.0, math.pi / 2), "right")
+    x, y, yaw = valve_stance((2.0, 0.5, 1.2, 0.0, 0.0, math.pi / 2), "right")
     assert (x, y, yaw) == pytest.approx((2.10, 0.0, math.pi / 2))  # 0.50 m back, 0.10 m to the right
+    assert valve_stance((2.0, 0.5, math.pi / 2), "right") == pytest.approx((2.10, 0.0, math.pi / 2))
+    # A low wheel: closer (0.6 m per metre below 1.095 m, to 0.46 m), also above a raised floor.
+    assert valve_stance((2.0, 0.5, 1.045, 0.0, 0.0, math.pi / 2))[1] == pytest.approx(0.5 - 0.47)
+    assert valve_stance((2.0, 0.5, 1.245, 0.0, 0.0, math.pi / 2), floor_z=0.2)[1] == pytest.approx(0.5 - 0.47)
+    assert valve_stance((2.0, 0.5, 0.5, 0.0, 0.0, math.pi / 2))[1] == pytest.approx(0.5 - 0.46)
 
 
 # --- on the simulator (slow) ----------------------------------------------------------------------

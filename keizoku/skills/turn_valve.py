@@ -103,6 +103,16 @@ GRIP_PITCH = math.radians(30.0)  # grip marks on the rim's front surface, from t
 # all of seeds 0-4 (elbow -0.9 rad at the grasp at 0.48 m, wrist forces 30-130 N); 0.50 m is
 # between them, and the tolerance below keeps the stance within 2 cm of it.
 STANCE_DISTANCE = 0.50
+# Lower wheels put the lowest grip marks farther from the crouched shoulder: step_valve seed 0's
+# wheel at 1.03 m, from 0.50 m, was grasped with the elbow at -0.1 rad and the strokes ran into the
+# same backward-bent elbow (cut at 370-470 N). Below STANCE_FULL_HEIGHT the stance comes closer by
+# STANCE_HEIGHT_SLOPE per metre of height, to at most STANCE_MIN_DISTANCE (the valve scene's seeds
+# 0 and 4, 1.06 and 1.05 m, turned from 0.45-0.51 m; seeds 1-3, 1.10-1.19 m, needed >= 0.48 m).
+STANCE_FULL_HEIGHT = 1.095  # m: the wheel centre's height above the floor the robot stands on
+STANCE_HEIGHT_SLOPE = 0.6
+STANCE_MIN_DISTANCE = 0.46
+# The executive's stance planners see the target's (x, y, yaw) only, so the approach aims at
+# STANCE_DISTANCE and the skill's stance check (which knows the height) walks the rest for a low wheel.
 STANCE_LATERAL = 0.10  # m toward the working hand's side
 # Closer than this: no corrective walk. The arm's good workspace is only a few cm deep (above):
 # 3 cm off sideways or forward, the highest wheel of the valve scene (seed 2, 1.19 m) was missed.
@@ -191,19 +201,33 @@ class ValveModel:
         return wheel_angle + k * self.grip_pitch
 
 
-def valve_stance(target_pose: Any, hand: str = "right") -> tuple[float, float, float]:
+def stance_distance(height: float | None) -> float:
+    """How far back from the wheel centre to stand [m] for a wheel ``height`` m above the floor
+    (None: unknown, ``STANCE_DISTANCE``); see ``STANCE_HEIGHT_SLOPE``."""
+    if height is None:
+        return STANCE_DISTANCE
+    closer = STANCE_HEIGHT_SLOPE * max(0.0, STANCE_FULL_HEIGHT - float(height))
+    return max(STANCE_MIN_DISTANCE, STANCE_DISTANCE - closer)
+
+
+def valve_stance(target_pose: Any, hand: str = "right", floor_z: float = 0.0) -> tuple[float, float, float]:
     """The stance (x, y, yaw; the target's frame, usually map) for turning a valve with ``hand``.
 
     ``target_pose``: (x, y, yaw) or (x, y, z, roll, pitch, yaw) of the valve target, or anything
-    with such a ``pose``.
+    with such a ``pose``; with z, the wheel's height above ``floor_z`` (the floor the robot will
+    stand on, in the same frame: the map's floor at the start by default) sets the distance.
     """
     pose = getattr(target_pose, "pose", target_pose)
     pose = tuple(float(v) for v in pose)
-    x, y, yaw = (pose[0], pose[1], pose[2]) if len(pose) == 3 else (pose[0], pose[1], pose[5])
+    if len(pose) == 3:
+        (x, y, yaw), height = pose, None
+    else:
+        x, y, yaw, height = pose[0], pose[1], pose[5], pose[2] - floor_z
+    d = stance_distance(height)
     side = -1.0 if hand == "right" else 1.0
     lat = side * STANCE_LATERAL
-    return (x - STANCE_DISTANCE * math.cos(yaw) - lat * math.sin(yaw),
-            y - STANCE_DISTANCE * math.sin(yaw) + lat * math.cos(yaw), yaw)
+    return (x - d * math.cos(yaw) - lat * math.sin(yaw),
+            y - d * math.sin(yaw) + lat * math.cos(yaw), yaw)
 
 
 @dataclass
@@ -309,8 +333,10 @@ class TurnValveBehaviour(SkillBehaviour):
 
     def _stance_error(self) -> tuple[float, float, tuple[float, float, float]]:
         x, y, yaw = _planar(self._T_valve)
-        goal = valve_stance((x, y, yaw), self.side)
-        sx, sy, syaw = stance_of(*self.controller.standing_feet())
+        left, right = self.controller.standing_feet()
+        goal = valve_stance((x, y, float(self._T_valve[2, 3]), 0.0, 0.0, yaw), self.side,
+                            floor_z=(left.z + right.z) / 2)
+        sx, sy, syaw = stance_of(left, right)
         return math.hypot(goal[0] - sx, goal[1] - sy), abs(wrap_angle(goal[2] - syaw)), goal
 
     @property
