@@ -125,7 +125,10 @@ STROKE_RANGE = {"right": (math.radians(-150.0), math.radians(-30.0)),
                 "left": (math.radians(30.0), math.radians(150.0))}
 STROKE_RATE = math.radians(60.0)  # rad/s, omega_max of Eq. 5.2 (0.21 m/s at the rim)
 LAG_GUESS = math.radians(3.0)  # the first stroke's expected shortfall (impedance yield, friction)
-TURN_MARGIN = math.radians(5.0)  # aim this far past the requested angle (the count is good to ~2 deg)
+# Aim this far past the requested angle: the count ran 1-3.5 deg ahead of the wheel in the valve
+# scene trials (seeds 0-4, ground truth scoring) and 2 deg in step_valve seed 0, where a final
+# stroke aimed 5 deg past ended 0.7 deg short of the full turn (359.3 deg).
+TURN_MARGIN = math.radians(10.0)
 FINAL_OVERRUN = math.radians(20.0)  # the last stroke may run this far past the range's end
 MIN_RESIST_MOMENT = 0.5  # N m against the motion: the rim was carried (the model's friction is ~3)
 MIN_FOLLOW = 0.3  # the wheel turned at least this share of the commanded stroke
