@@ -69,6 +69,7 @@ class ControlState(enum.Enum):
 
 POSTURES = {"stand": 1.02, "crouch": 0.84}
 W_FEET, W_COM, W_TRUNK, W_HAND, W_POSTURE = 100.0, 100.0, 10.0, 10.0, 1.0
+KNEE_MIN = 0.15  # rad: the least knee bend the IK commands (see WholeBodyController.__init__)
 
 
 @dataclass
@@ -109,6 +110,14 @@ class WholeBodyController:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.robot = placo.HumanoidRobot(str(URDF_PATH))
+        # The IK keeps the knees bent at least KNEE_MIN: at the straight-knee singularity the
+        # knee's column of the foot Jacobian has no component along the leg, so a solver that
+        # reached it never bends the knee again. door_carry_valve seed 0: the rear leg, stretched
+        # as the body rose onto the step, locked straight (knee 0.000), the swing foot stayed
+        # 6 cm below its target and its toe hit the step's edge.
+        for side in ("left", "right"):
+            lo, hi = self.robot.get_joint_limits(f"{side}_knee")
+            self.robot.set_joint_limits(f"{side}_knee", max(float(lo), KNEE_MIN), float(hi))
         self.solver = placo.KinematicsSolver(self.robot)
         self.solver.enable_joint_limits(True)
         self.solver.enable_velocity_limits(True)
