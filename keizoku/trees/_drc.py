@@ -30,6 +30,7 @@ PLACES = {"place_table": (9.4, -1.35, 0.75)}  # where the box may go (centre of 
 PLACE_STANDOFF = 0.55  # m from the place point to the stance, facing it
 VALVE_HINT = (12.0, 0.0, 1.1)  # the valve on the far wall
 VALVE_APPROACH_DISTANCE = 1.5  # m: the first stance goal toward the valve hint
+VALVE_APPROACH_YAW_TOLERANCE = math.radians(5.0)  # turn_valve refines the stance (see ``valve``)
 # Where the recognisers look (keizoku.skills.recognition.SearchRegion): within 1.5 m of the hints
 # (the briefing is good to a few tens of cm; a whole-map search took a wall corner for the valve).
 TARGET_REGIONS = {"door": (DOOR_HINT[:2], 1.5), "valve": (VALVE_HINT[:2], 1.5)}
@@ -91,8 +92,12 @@ def valve(ctx: Any, hand: str = "right", hint: tuple[float, float, float] = VALV
     from keizoku.skills.turn_valve import ValveStance
 
     vx, vy, _ = hint
+    # The approach brings the robot near the stance; turn_valve checks the stance itself and walks
+    # the rest (beyond 2 cm / 2 deg). With the walk's default 2.9 deg the approach failed
+    # door_carry_valve seed 0 "stopped 0.03 m and 3.1 deg from the goal after 3 plans".
     approach = ctx.approach("approach_valve", target="valve", planner=ValveStance(hand=hand),
-                            initial_goal=(vx - VALVE_APPROACH_DISTANCE, vy, 0.0))
+                            initial_goal=(vx - VALVE_APPROACH_DISTANCE, vy, 0.0),
+                            params={"tolerance_xy": 0.05, "tolerance_yaw": VALVE_APPROACH_YAW_TOLERANCE})
     # No gaze (the valve is recognised on the accumulated cloud); with the head turned toward the
     # valve the robot fell stepping down the step in step_valve seed 0, without it it did not.
     return _seq("valve", approach, ctx.skill("turn_valve", name="turn_valve", target="valve", turns=1.0, hand=hand))
