@@ -44,8 +44,14 @@ def test_imu_measure_matches_the_array_form_bit_for_bit():
             ref.orientation_error[:] = 0.0
         out = fast.measure(gyro, accel, tuple(q), 0.002)
         exp = _measure_reference(ref, gyro, accel, tuple(q), 0.002)
-        for o, e in zip(out, exp):
+        (g, a, quat), (ge, ae, quate) = out, exp
+        for o, e in ((g, ge), (a, ae)):
             assert o.dtype == e.dtype and np.array_equal(o, e)
+        # The quaternion's norm: the reference's ``q @ q`` is a BLAS dot, whose summation order
+        # depends on the CPU's kernel (equal here in 200k cases, not promised on CI's machine);
+        # the fast path sums in Python, the same on every machine. Within 2 ulp, not bit for bit.
+        assert quat.dtype == quate.dtype
+        np.testing.assert_array_max_ulp(quat, quate, maxulp=2)
         assert np.array_equal(fast.orientation_error, ref.orientation_error)
 
 
