@@ -683,9 +683,7 @@ class TurnValveBehaviour(SkillBehaviour):
     def _unreach(self, then: str) -> Status:
         """Palm back to its pose at rest (base frame, straight line), then stage ``then``."""
         self.controller.release(self.side)
-        self.controller.set_hand_impedance(self.side, False)
-        if self._T_rest_palm is not None:
-            self.controller.move_hand(self.side, self._T_rest_palm, UNREACH_S, frame="base")
+        self._palm_to_rest()
         self._then = then
         self._enter("unreach")
         return Status.RUNNING
@@ -724,6 +722,12 @@ class TurnValveBehaviour(SkillBehaviour):
             return Status.RUNNING
         return self._unreach("failing")
 
+    def _palm_to_rest(self) -> None:
+        """Impedance off, the palm back along a straight line (base frame) to its pose at rest."""
+        self.controller.set_hand_impedance(self.side, False)
+        if self._T_rest_palm is not None:
+            self.controller.move_hand(self.side, self._T_rest_palm, UNREACH_S, frame="base")
+
     def _rest_arm(self) -> None:
         self.controller.release(self.side)
         self.controller.set_hand_impedance(self.side, False)
@@ -750,9 +754,7 @@ class TurnValveBehaviour(SkillBehaviour):
             if not c.hand_done(self.side):
                 return False
             self._halting = "unreach"
-            if self._T_rest_palm is not None:
-                c.set_hand_impedance(self.side, False)
-                c.move_hand(self.side, self._T_rest_palm, UNREACH_S, frame="base")
+            self._palm_to_rest()
         if getattr(self, "_halting", None) == "unreach":
             if not c.hand_done(self.side):
                 return False

@@ -396,6 +396,17 @@ class _ShapeBounds:
     uhi: np.ndarray
 
 
+def _in_boxes(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Whether coordinate-major points ``p`` (3, ...) lie in the axis-aligned boxes ``lo``..``hi``
+    (3, ...; broadcast against ``p``), one in-place comparison per axis bound."""
+    inside = p[0] >= lo[0]
+    inside &= p[0] <= hi[0]
+    inside &= p[1] >= lo[1]
+    inside &= p[1] <= hi[1]
+    inside &= p[2] >= lo[2]
+    inside &= p[2] <= hi[2]
+    return inside
+
 def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBounds):
     """Exact test of candidate points against their scan's shapes, after two bounds culls.
 
@@ -416,13 +427,7 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     pt = np.ascontiguousarray(p.T)  # (3, c)
     L = np.take(b.glo, sc, axis=2)  # (3, G, c): each candidate's own scan's group bounds
     H = np.take(b.ghi, sc, axis=2)
-    pair = pt[0] >= L[0]
-    pair &= pt[0] <= H[0]
-    pair &= pt[1] >= L[1]
-    pair &= pt[1] <= H[1]
-    pair &= pt[2] >= L[2]
-    pair &= pt[2] <= H[2]
-    pg, pc = np.nonzero(pair)
+    pg, pc = np.nonzero(_in_boxes(pt, L, H))
     if pc.size == 0:
         return inside, carried
     # Each (point, group) pair becomes (point, shape) pairs for the group's members.
@@ -434,12 +439,7 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     ps = sc[pc]
     q = pt[:, pc]
     L, H = b.lo[ps, pk].T, b.hi[ps, pk].T  # (3, pairs) views
-    ok = q[0] >= L[0]
-    ok &= q[0] <= H[0]
-    ok &= q[1] >= L[1]
-    ok &= q[1] <= H[1]
-    ok &= q[2] >= L[2]
-    ok &= q[2] <= H[2]
+    ok = _in_boxes(q, L, H)
     pc, pk, ps = pc[ok], pk[ok], ps[ok]
     if pc.size == 0:
         return inside, carried
