@@ -258,7 +258,6 @@ class MapBuilder(Estimator):
             self._batch_start = float(scan.stamp)
         self._batch.append((scan, q, T, carried))
         self._batch_stamp = float(scan.stamp)
-        self._robot_position = T[:3, 3].copy()
 
     def _maybe_flush(self, world: WorldModel, now: float) -> None:
         if not self._batch:
@@ -277,17 +276,25 @@ class MapBuilder(Estimator):
         batch, self._batch = self._batch, []
         self._batch_spin, self._batch_start = 0.0, None
         stamp = self._batch_stamp
+        self._robot_position = batch[-1][2][:3, 3].copy()  # the newest scan's base position
         # Scans with another beam table or range limits than the first are placed in their own group.
         groups: dict[tuple, list] = {}
+        tables: dict[int, tuple] = {}  # a scanner's beam table is one array: read it once per flush
         for item in batch:
             sc = item[0]
-            key = (sc.angles.shape, float(sc.range_min), float(sc.range_max), sc.angles[0], sc.angles[-1])
+            beams = tables.get(id(sc.angles))
+            if beams is None:
+                beams = tables[id(sc.angles)] = (sc.angles.shape, sc.angles[0], sc.angles[-1])
+            key = (beams, float(sc.range_min), float(sc.range_max))
             groups.setdefault(key, []).append(item)
         parts = []
         for items in groups.values():
             carried = [it[3] for it in items]
-            pts, _, dropped = place_batch([it[0] for it in items], np.stack([it[1] for it in items]),
-                                          np.stack([it[2] for it in items]), self.kin, self.params.self_margin,
+            q_batch = np.empty((len(items),) + np.shape(items[0][1]))
+            T_batch = np.empty((len(items), 4, 4))
+            for i, it in enumerate(items):  # rows filled in place: cheaper than two np.stack
+                q_batch[i], T_batch[i] = it[1], it[2]
+            pts, _, dropped = place_batch([it[0] for it in items], q_batch, T_batch, self.kin, self.params.self_margin,
                                           carried if any(c is not None for c in carried) else None,
                                           above_base=self.params.map_above_base)
             self.acc.add_dropped(dropped)

@@ -268,6 +268,20 @@ def _beam_trig(angles: np.ndarray) -> np.ndarray:
     return cs
 
 
+_TRIG32_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _beam_trig32(cs: np.ndarray) -> np.ndarray:
+    """(2, n) float32 cos/sin rows of a :func:`_beam_trig` table, cached with it."""
+    hit = _TRIG32_CACHE.get(id(cs))
+    if hit is None or hit[0] is not cs:
+        if len(_TRIG32_CACHE) > 8:
+            _TRIG32_CACHE.clear()
+        hit = (cs, np.ascontiguousarray(cs.T, dtype=np.float32))
+        _TRIG32_CACHE[id(cs)] = hit
+    return hit[1]
+
+
 def scan_points(scan: LidarScan, T_odom_lidar: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
     """The valid returns of one scan as points in the frame ``T_odom_lidar`` maps into.
 
@@ -352,15 +366,15 @@ class BodyShapes:
 
 
 _CULL_GROUP = 4  # link shapes per cull group: consecutive in LINKS order, so neighbours on a chain
-_GROUP_STARTS: dict[bytes, np.ndarray] = {}
+_GROUP_STARTS: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _cull_groups(carried: np.ndarray) -> np.ndarray:
-    """Start of each cull group along the shape axis: runs of up to ``_CULL_GROUP`` link shapes,
-    each carried-object slot alone (so an absent one empties only its own group). Cached."""
+def _cull_groups(carried: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and size of each cull group along the shape axis: runs of up to ``_CULL_GROUP`` link
+    shapes, each carried-object slot alone (so an absent one empties only its own group). Cached."""
     key = carried.tobytes()
-    starts = _GROUP_STARTS.get(key)
-    if starts is None:
+    groups = _GROUP_STARTS.get(key)
+    if groups is None:
         out, run, prev = [], 0, False
         for i, c in enumerate(bool(x) for x in carried):
             if i == 0 or c or prev or run >= _CULL_GROUP:
@@ -368,10 +382,11 @@ def _cull_groups(carried: np.ndarray) -> np.ndarray:
                 run = 0
             run, prev = run + 1, c
         starts = np.array(out, dtype=np.int64)
+        groups = (starts, np.diff(np.append(starts, len(carried))))
         if len(_GROUP_STARTS) > 8:
             _GROUP_STARTS.clear()
-        _GROUP_STARTS[key] = starts
-    return starts
+        _GROUP_STARTS[key] = groups
+    return groups
 
 
 @dataclass(frozen=True)
@@ -460,10 +475,9 @@ def _union_bounds(shapes: BodyShapes) -> _ShapeBounds:
     """Per-shape bounds (S, k, 3), per cull group and their per-scan union (S, 3) over present shapes."""
     lo, hi = shapes.aabb()
     present = (shapes.half[..., 0] >= 0)[..., None]
-    start = _cull_groups(shapes.carried)
+    start, size = _cull_groups(shapes.carried)
     glo = np.minimum.reduceat(np.where(present, lo, np.inf), start, axis=1)
     ghi = np.maximum.reduceat(np.where(present, hi, -np.inf), start, axis=1)
-    size = np.diff(np.append(start, lo.shape[1]))
     t = (2, 1, 0)
     return _ShapeBounds(lo, hi, np.ascontiguousarray(glo.transpose(t)), np.ascontiguousarray(ghi.transpose(t)),
                         start, size, glo.min(axis=1), ghi.max(axis=1))
@@ -559,6 +573,7 @@ class RobotKinematics:
         self._lv_P = P[order]
         self._lv_A9 = np.ascontiguousarray(A[order].reshape(-1, 9).T)  # (9, J-2)
         self._lv_B9 = np.ascontiguousarray(B[order].reshape(-1, 9).T)
+        self._lv_P9 = np.ascontiguousarray(P[order][:, :3, :3].reshape(-1, 9).T)
         ends = np.cumsum([2] + [len(lv) for lv in self._levels])
         self._lv_slices = [(int(ends[i]), int(ends[i + 1]), self._lv_index[self._parents[lv]])
                            for i, lv in enumerate(self._levels)]
@@ -622,7 +637,8 @@ class RobotKinematics:
         # Rodrigues about the joint's unit axis, premultiplied by the joint placement's rotation,
         # computed entry-major ((9, S, J-2): loops along the joints, not 3-element rows).
         rot = s * self._lv_A9[:, None] + c * self._lv_B9[:, None]
-        local[:, :, :3, :3] += rot.transpose(1, 2, 0).reshape(S, J - 2, 3, 3)
+        rot += self._lv_P9[:, None]  # placement + Rodrigues terms, added entry-major before one copy out
+        local[:, :, :3, :3] = rot.transpose(1, 2, 0).reshape(S, J - 2, 3, 3)
         T = np.empty((S, J, 4, 4))
         T[:, :2] = np.eye(4)
         if T_base is not None:
@@ -733,11 +749,18 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
     # Coordinate-major float32 planes (S, n): contiguous for the comparisons below, half the
     # memory traffic of float64; float32 resolves 1 um at 10 m.
     rz = np.where(ok, r, 0.0).astype(np.float32)
-    u = rz * cs[:, 0].astype(np.float32)
-    v = rz * cs[:, 1].astype(np.float32)
+    cs32 = _beam_trig32(cs)
+    u = rz * cs32[0]
+    v = rz * cs32[1]
     Mf = M.astype(np.float32)
     t = T_odom_lidar[:, :3, 3].astype(np.float32)
-    X, Y, Z = (u * Mf[:, 0, i, None] + v * Mf[:, 1, i, None] + t[:, i, None] for i in range(3))
+    X, Y, Z = np.empty((3, S, n), np.float32)
+    vb = np.empty((S, n), np.float32)
+    for i, a in enumerate((X, Y, Z)):  # u * M0i + v * M1i + ti, in place
+        np.multiply(u, Mf[:, 0, i, None], out=a)
+        np.multiply(v, Mf[:, 1, i, None], out=vb)
+        a += vb
+        a += t[:, i, None]
     if z_max is not None:
         high = ok & (Z > np.asarray(z_max, dtype=np.float32)[:, None])
         n_high_map = int(np.count_nonzero(high))
@@ -753,10 +776,13 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
         # comparisons did, and those run on the few returns left. The margin covers the float32
         # coordinates' rounding (~1e-7 of their magnitude), so the candidates are the same.
         origin = T_odom_lidar[:, :3, 3]
-        reach = np.sqrt(np.sum(np.maximum(np.abs(blo - origin), np.abs(bhi - origin)) ** 2, axis=1))
+        far = np.maximum(np.abs(blo - origin), np.abs(bhi - origin))  # the farthest corner, per axis
+        reach = np.sqrt(np.einsum("si,si->s", far, far))
         reach += 1e-3 + 1e-6 * (np.abs(origin).max(axis=1) + reach)
         with np.errstate(invalid="ignore"):
-            near = np.flatnonzero(ok & (r <= reach[:, None]))
+            near = r <= reach[:, None]
+        near &= ok
+        near = np.flatnonzero(near)
         ulo, uhi = blo.astype(np.float32), bhi.astype(np.float32)
         sn = near // n
         xn, yn, zn = np.take(X, near), np.take(Y, near), np.take(Z, near)
@@ -779,13 +805,13 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
                 dropped["self"], dropped["carried_object"] = n_in - n_car, n_car
                 keep = ok.copy()
                 keep.reshape(-1)[cand[ins]] = False
-    flat = np.flatnonzero(keep)
-    pts = np.empty((3, flat.size))
+    per_scan = np.count_nonzero(keep, axis=1)
+    pts = np.empty((3, int(per_scan.sum())))
     for i, a in enumerate((X, Y, Z)):
-        pts[i] = np.take(a, flat)
+        pts[i] = a[keep]  # row-major compaction: scan by scan, beams in order
     # (m, 3) as a view of (3, m): the compaction writes rows, and the voxel and heightmap
     # insertions read whole coordinates contiguously.
-    return pts.T, flat // n, dropped
+    return pts.T, np.repeat(np.arange(S), per_scan), dropped
 
 
 def place_scan(scan: LidarScan, q_joints: np.ndarray, T_odom_base: np.ndarray, model: RobotKinematics,
@@ -820,7 +846,9 @@ def place_batch(scans: Sequence[LidarScan], q_batch: np.ndarray, T_odom_base: np
     jT = model.joint_poses(q_batch, T_ob)  # odom <- joint, every scan's posture
     T_ol = model.frames_from(jT, "head_lidar")
     shapes = model.shapes_from(jT, margin, carried)  # in the odometry frame, like the returns
-    ranges = np.stack([np.asarray(s.ranges, dtype=float) for s in scans])
+    ranges = np.empty((len(scans), len(scans[0].ranges)))
+    for i, sc in enumerate(scans):  # one row each: cheaper than stacking converted copies
+        ranges[i] = sc.ranges
     spins = np.array([s.spin_angle for s in scans], dtype=float)
     s0 = scans[0]
     z_max = None if above_base is None else T_ob[:, 2, 3] + above_base
@@ -973,13 +1001,17 @@ class VoxelIndex:
         pos = self._hash(keys)
         # First round on the whole batch in as few passes as possible: most keys are usually in
         # the table at their home cell (re-observed voxels).
-        s = np.take(tab, pos)
-        slots = s.astype(np.int64)
-        # An empty cell (-1) reads the last key: a valid index, and masked out by s >= 0.
-        hit = np.take(self.keys, s) == keys
-        hit &= s >= 0
-        miss = np.flatnonzero(~hit)
-        ai, ap = self._to_key_or_empty(keys, pos[miss], slots, miss)
+        slots = np.take(tab, pos).astype(np.int64)
+        # An empty cell (-1) reads the last key: a valid index, and masked out below.
+        hit = np.take(self.keys, slots) == keys
+        empty = slots < 0
+        miss = np.flatnonzero(~(hit | empty))
+        # Keys whose home cell is empty are absent after one probe; the others probe on from the
+        # next cell. Reported in probe-count order, the home-empty ones first, as rounds would.
+        ai, ap = self._to_key_or_empty(keys, (pos[miss] + 1) & mask, slots, miss)
+        if empty.any():
+            home = np.flatnonzero(empty)
+            ai, ap = np.concatenate([home, ai]), np.concatenate([pos[home], ap])
         new_parts: list[np.ndarray] = []
         nxt = self.size
         while ai.size:
@@ -1271,7 +1303,9 @@ class VoxelMap:
         np.multiply(points.T, 1.0 / self.voxel_size, out=scaled)
         fl = np.floor(scaled)
         ijk = fl.astype(np.int64)
-        if ijk.min() < -KEY_OFFSET or ijk.max() >= KEY_OFFSET:
+        # The range test on the floats (vectorised reductions, unlike int64 ones); written so a
+        # NaN (whose min/max is NaN and compares False) takes the filtering branch too.
+        if not (fl.min() >= -KEY_OFFSET and fl.max() < KEY_OFFSET):
             ok = np.all((ijk >= -KEY_OFFSET) & (ijk < KEY_OFFSET), axis=0)
             ijk, scaled, fl = ijk[:, ok], scaled[:, ok], fl[:, ok]
             if ijk.size == 0:
@@ -1291,20 +1325,24 @@ class VoxelMap:
             self._grow(n0 + n_new)
             self.n = n0 + n_new
         uniq, grp = group_ids(slots, self._scratch)
+        grp = grp.astype(np.intp)  # once: bincount takes intp, and runs four times
         k = uniq.size
         off, n_old = _unpack_state(np.take(self._state, uniq))
         cnt = np.bincount(grp, minlength=k)
         mean = np.empty((3, k))
         for i in range(3):
             mean[i] = np.bincount(grp, scaled[i], minlength=k)
-        mean /= cnt
+        mean /= cnt.astype(float)  # once, not a cast per axis (the same division)
         n_old = n_old.astype(np.int64)
         # Saturated voxels get no weight (their centroid and count stay): cheaper than splitting
-        # the batch into moving and saturated voxels.
-        k_eff = np.clip(self.max_count - n_old, 0, cnt)
+        # the batch into moving and saturated voxels. k_eff = clip(max_count - n_old, 0, cnt).
+        k_eff = self.max_count - n_old
+        np.maximum(k_eff, 0, out=k_eff)
+        np.minimum(k_eff, cnt, out=k_eff)
         total = n_old + k_eff
         old = np.empty((3, k))
-        np.multiply(off.T, 0.5 / OFFSET_STEPS, out=old)
+        for i in range(3):  # per axis: the int8 offsets are 4 bytes apart, a strided read each
+            np.multiply(off[:, i], 0.5 / OFFSET_STEPS, out=old[i])
         old += 0.5  # [0, 1) units
         # Running mean, old + (new - old) * k_eff / total, back to int8 offset steps. The same
         # operations in the same order as a plain expression (maps are bit-identical), in place.
@@ -1316,7 +1354,9 @@ class VoxelMap:
         np.rint(mean, out=mean)
         np.clip(mean, -OFFSET_STEPS, OFFSET_STEPS, out=mean)
         packed = np.empty((k, 4), np.uint8)
-        np.copyto(packed[:, :3].view(np.int8).T, mean, casting="unsafe")  # integers in [-127, 127]
+        offsets = packed[:, :3].view(np.int8)
+        for i in range(3):  # integers in [-127, 127]; one strided write per axis (half the time of one 2-D one)
+            np.copyto(offsets[:, i], mean[i], casting="unsafe")
         packed[:, 3] = total
         if self._shared:  # copy-on-write: a snapshot holds the current state and stamps
             self._unshare()
@@ -1703,6 +1743,7 @@ class HeightGrid:
             if len(z) == 0:
                 return
         uniq, g = group_ids(cell, self._scratch)
+        g = g.astype(np.intp)  # once: the bincounts and gathers below take intp
         k = uniq.size
         gmax = np.full(k, -np.inf)
         np.maximum.at(gmax, g, z)
@@ -1715,23 +1756,35 @@ class HeightGrid:
             self._unshare()
         flat_mean, flat_m2, flat_n = self.mean.reshape(-1), self.m2.reshape(-1), self.samples.reshape(-1)
         flat_count = self.count.reshape(-1)
-        count = flat_count[uniq] + np.bincount(g, minlength=k).astype(np.int32)
+        count = np.take(flat_count, uniq)
+        count += np.bincount(g, minlength=k).astype(np.int32)
         flat_count[uniq] = count
-        na = flat_n[uniq].astype(float)
-        ma = flat_mean[uniq].astype(float)
-        m2a = flat_m2[uniq].astype(float)
+        na = np.take(flat_n, uniq).astype(float)
+        ma = np.take(flat_mean, uniq).astype(float)
+        m2a = np.take(flat_m2, uniq).astype(float)
         with np.errstate(invalid="ignore"):
             replace = (na == 0) | (mb > ma + self.band)
-            keep = ~replace & (mb < ma - self.band)
-        merge = ~replace & ~keep
+            keep = mb < ma - self.band
+        keep &= ~replace
+        # Per cell: replace -> the batch's layer, keep -> the stored one, otherwise the merge.
+        # The merge is computed everywhere and the other two cases written over it in place.
         nsum = na + nb
-        n = np.where(replace, nb, np.where(merge, nsum, na))
         delta = mb - ma
         with np.errstate(invalid="ignore", divide="ignore"):
-            m_merge = ma + delta * nb / nsum
-            m2_merge = m2a + m2b + delta * delta * na * nb / nsum
-        mean = np.where(replace, mb, np.where(merge, m_merge, ma))
-        m2 = np.where(replace, m2b, np.where(merge, m2_merge, m2a))
+            mean = delta * nb
+            mean /= nsum
+            mean += ma  # ma + delta * nb / nsum
+            m2 = delta * delta
+            m2 *= na
+            m2 *= nb
+            m2 /= nsum
+            m2 += m2a + m2b  # m2a + m2b + delta * delta * na * nb / nsum
+        n = nsum
+        for merged, stored, batch in ((mean, ma, mb), (m2, m2a, m2b), (n, na, nb)):
+            np.copyto(merged, stored, where=keep)
+            np.copyto(merged, batch, where=replace)
+        # Cast once to the cells' types: the same values go into the arrays and the spare's replay.
+        mean, m2, n = mean.astype(np.float32), m2.astype(np.float32), n.astype(np.int32)
         flat_mean[uniq] = mean
         flat_m2[uniq] = m2
         flat_n[uniq] = n
