@@ -128,3 +128,92 @@ def test_telemetry_round_trips_within_its_quantisation():
     assert 8 * (per_s + 10 * 24) < 9600
     with pytest.raises(ValueError, match="telemetry"):
         tm.unpack_frame(b"\x00\x01")
+
+
+# --- the supervisor's task selection, on a stand-in mission (no simulator) ----------------------------
+def _stand_in_supervisor(autonomy="high"):
+    """A supervisor over a mission whose tasks are instant py_trees Success nodes (``go to`` checks its
+    target as the DRC missions' does), ticked without a simulator."""
+    import types
+    from pathlib import Path
+
+    import py_trees
+
+    from keizoku.executive.loader import Mission
+    from keizoku.executive.teleop.supervisor import Supervisor
+
+    def go_to(target):
+        if target != "valve":
+            raise ValueError(f"no target {target!r} to go to; known: valve")
+        return py_trees.behaviours.Success(name="go_to_valve")
+
+    module = types.SimpleNamespace(
+        build_tree=None, TASK_ORDER=[("open door", {}), ("turn valve", {})],
+        build_tasks=lambda ctx: {"open door": lambda: py_trees.behaviours.Success(name="door"),
+                                 "turn valve": lambda: py_trees.behaviours.Success(name="valve"), "go to": go_to})
+    sup = Supervisor(Mission(name="stand_in", path=Path("<stand_in>"), kind="python", module=module), autonomy)
+    standing = types.SimpleNamespace(at_rest=lambda: True, halt=lambda: None)  # a robot that stands still
+    ctx = types.SimpleNamespace(skill_context=types.SimpleNamespace(now=0.0, controller=standing))
+    root = sup.build_root(ctx)
+
+    def tick():
+        ctx.skill_context.now += 0.1
+        for _ in root.tick():
+            pass
+        return root.status
+
+    return sup, tick
+
+
+def test_task_commands_answer_the_proposed_next_task_and_the_mission_ends():
+    from keizoku.executive.common import Status
+
+    sup, tick = _stand_in_supervisor()
+    assert tick() is Status.RUNNING and sup.proposal.text == "next task: open door"
+    assert sup.awaiting_operator()  # a lockstep run holds the simulator here
+    sup.submit(1, "go to nowhere")  # the task factory's ValueError: refused, the executive goes on
+    sup.submit(2, "carry box to the kitchen")  # a task this mission does not have
+    assert not sup.awaiting_operator()  # a command waits in the inbox
+    assert tick() is Status.RUNNING
+    assert sup.book.records[1].state.value == "rejected" and "no target 'nowhere'" in sup.book.records[1].reason
+    assert sup.book.records[2].state.value == "rejected" and "has no 'carry' task" in sup.book.records[2].reason
+    sup.submit(3, "open door")
+    assert tick() is Status.RUNNING
+    assert sup.book.records[3].state.value == "finished" and sup.done == ["open door"]
+    assert sup.proposal.text == "next task: turn valve"  # the answered proposal is gone, the next one waits
+    sup.submit(4, "turn valve")
+    assert sup.submitted_tick[4] == sup.ticks
+    assert tick() is Status.SUCCESS and sup.book.records[4].state.value == "finished"
+    assert not sup.awaiting_operator()  # done: nothing to wait for
+
+
+def test_full_autonomy_runs_the_tasks_without_waiting():
+    from keizoku.executive.common import Status
+
+    sup, tick = _stand_in_supervisor("full")
+    statuses = [tick() for _ in range(3)]
+    assert Status.SUCCESS in statuses and sup.done == ["open door", "turn valve"]
+    assert all(r.id >= 0x80000000 and r.state.value == "finished" for r in sup.book.records.values())
+
+
+def test_lockstep_answers_take_effect_in_the_tick_the_robot_asked_in():
+    """With a lockstep wait (the world held while the robot waits on the operator) the operator's
+    task commands start their tasks in the tick the robot proposed them, as the autonomous
+    mission's Sequence starts its next child: the whole stand-in mission runs in one tick."""
+    from keizoku.executive.common import Status
+
+    sup, tick = _stand_in_supervisor()
+    answers = iter([(1, "fly"), (2, "open door"), (3, "turn valve")])
+    asked = []
+
+    def operator():  # what RobotLink.wait_for_operator does with the commands that arrive
+        asked.append(sup.proposal.text if sup.proposal is not None else None)
+        cid, text = next(answers)
+        sup.submit(cid, text)
+        return True
+
+    sup.wait_for_operator = operator
+    assert tick() is Status.SUCCESS and sup.ticks == 1
+    assert asked == ["next task: open door", "next task: open door", "next task: turn valve"]
+    assert sup.book.records[1].state.value == "rejected"  # a bad answer: the robot asks again
+    assert [sup.book.records[c].state.value for c in (2, 3)] == ["finished", "finished"]

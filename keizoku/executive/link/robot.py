@@ -14,6 +14,14 @@
 * treats ``LINK_TIMEOUT_S`` without a valid envelope (commands or the operator's 1 Hz
   heartbeat) as a lost link: the supervisor pauses (the robot finishes its step and stands) and
   waits for ``resume``.
+
+``lockstep`` (stepped simulation only) makes a teleoperated run reproducible: when the robot
+waits on the operator (a proposal waits, nothing runs) the supervisor's tick calls
+:meth:`RobotLink.wait_for_operator`, which holds the simulator (telemetry and the link's
+watchdog go on) until a command arrives and hands it over, so it takes effect in the tick the
+robot asked in, however long the operator took; commands are handed over only from the tree's
+first tick on. Commands that arrive while something runs (``stop``) are handed over at the next
+control tick, as without lockstep.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -51,11 +60,20 @@ class RobotLink:
         listen: the endpoint to listen on.
         robot: the robot's name in the key expressions.
         broadband: the burst model of the broadband channel.
+        lockstep: hold the (stepped) simulator while the robot waits on the operator (module doc).
     """
 
     def __init__(self, runner: Any, supervisor: Supervisor, key: bytes, listen: str, robot: str = "robot",
-                 broadband: Broadband | None = None):
+                 broadband: Broadband | None = None, lockstep: bool = False):
+        if lockstep and getattr(runner, "realtime", False):
+            raise ValueError("lockstep needs a stepped simulation (the wall clock cannot be held)")
         self.runner, self.supervisor = runner, supervisor
+        self.lockstep = bool(lockstep)
+        self._held: deque[tuple[int, str]] = deque()  # lockstep: verified commands not yet handed over
+        self._wake = threading.Event()
+        self.held_s = 0.0  # lockstep: wall time the simulator was held waiting on the operator
+        if self.lockstep:
+            supervisor.wait_for_operator = self.wait_for_operator
         self.verifier = EnvelopeVerifier(key)
         self.uplink = Narrowband()  # operator -> robot
         self.downlink = Narrowband()  # robot -> operator
@@ -91,6 +109,11 @@ class RobotLink:
         if self.supervisor.link_lost:
             self.supervisor.set_link_lost(False)
         if v.text == HEARTBEAT:
+            return
+        if self.lockstep:
+            with self._lock:
+                self._held.append((v.seq, v.text))
+            self._wake.set()
             return
         self.supervisor.submit(v.seq, v.text)
 
@@ -177,11 +200,45 @@ class RobotLink:
         self.frames_sent += 1
 
     # --- the loop -------------------------------------------------------------------------------------
-    def step(self) -> None:
-        self.runner.step()
-        now = time.time()
+    def _check_link(self, now: float) -> None:
         if self.heard_from_operator and now - self.last_valid > LINK_TIMEOUT_S and not self.supervisor.link_lost:
             self.supervisor.set_link_lost(True)
+
+    def _hand_over(self) -> bool:
+        """Lockstep: give held commands to the supervisor once its tree has ticked; whether any."""
+        if self.supervisor.ticks < 1:
+            return False
+        with self._lock:
+            held, self._held = list(self._held), deque()
+        for cid, text in held:
+            self.supervisor.submit(cid, text)
+        return bool(held)
+
+    def wait_for_operator(self) -> bool:
+        """Lockstep, inside the supervisor's tick: hold the simulator until there is a command
+        to handle (an operator's, or the robot's own pause when the link is lost); True then.
+        An interrupt (Ctrl-C) here aborts the run."""
+        t0 = time.time()
+        try:
+            while not self._held and not self.supervisor.has_inbox():
+                self._wake.wait(FRAME_PERIOD_S)
+                self._wake.clear()
+                now = time.time()
+                self._check_link(now)
+                self.publish(now)
+        except KeyboardInterrupt:
+            self.supervisor.submit_internal("abort")
+        finally:
+            self.held_s += time.time() - t0
+        self._hand_over()
+        return True
+
+    def step(self) -> None:
+        if self.lockstep:
+            self._hand_over()
+        self.runner.step()
+        now = time.time()
+        self._check_link(now)
         self.publish(now)
 
     def run(self, until: float | None = None) -> Any:

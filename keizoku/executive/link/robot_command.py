@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-sensors", action="store_true", help="no lidar and camera (faster)")
     parser.add_argument("--stepped", action="store_true",
                         help="run the sim as fast as it goes instead of pacing it to the wall clock")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="stepped, and the sim is held while the robot waits on the operator "
+                             "(reproducible teleoperated runs: tests)")
     parser.add_argument("--outdoor", action="store_true", help="broadband always up (indoors: bursts every 30 s)")
     parser.add_argument("--max-seconds", type=float, default=None, help="end the run after this much sim time")
     parser.add_argument("--summary", default=None, metavar="FILE.json")
@@ -51,15 +54,15 @@ def _run(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     sup = Supervisor(mission, autonomy=args.autonomy)
     runner = Runner(sup.build_mission(), scene=args.scene, seed=args.seed, sensors=not args.no_sensors,
-                    realtime=not args.stepped, max_seconds=args.max_seconds)
+                    realtime=not (args.stepped or args.lockstep), max_seconds=args.max_seconds)
     link = RobotLink(runner, sup, key, args.listen, robot=args.name,
-                     broadband=Broadband(outdoor=args.outdoor, start=time.time()))
+                     broadband=Broadband(outdoor=args.outdoor, start=time.time()), lockstep=args.lockstep)
     print(f"keizoku robot: mission {mission.name} on {runner.scene}, listening on {args.listen} "
           f"as {args.name!r}", flush=True)
     try:
         summary = link.run()
-    except KeyboardInterrupt:
-        sup.submit(-2, "abort")
+    except KeyboardInterrupt:  # abort (halting the skills safely), then summarise
+        sup.submit_internal("abort")
         summary = link.run()
     finally:
         link.close()
@@ -74,7 +77,12 @@ def _run(args: argparse.Namespace) -> int:
             "stops": {str(k): v for k, v in sup.stop_walls.items()},
             "downlink_peak_bit_per_s": link.downlink.peak_bits_per_s(),
             "uplink_peak_bit_per_s": link.uplink.peak_bits_per_s(),
-            "frames_sent": link.frames_sent, "refused": link.refused}, indent=1))
+            "frames_sent": link.frames_sent, "refused": link.refused, "held_s": link.held_s,
+            "stops_sim": {str(cid): {"submitted_tick": sup.submitted_tick.get(cid), "handled_tick": tick,
+                                     "handled_sim_s": t, "rest_sim_s": sup.stop_walls.get(cid, {}).get("rest_sim_s")}
+                          for cid, (tick, t) in sup.stop_handled_at.items()},
+            "commands": {str(r.id): {"text": r.text, "state": r.state.value, "reason": r.reason,
+                                     "history_sim_s": r.history} for r in sup.book.records.values()}}, indent=1))
     print(summary.line() + f"; link: {link.frames_sent} frames, peak {link.downlink.peak_bits_per_s():.0f} bit/s, "
           f"{len(link.refused)} envelopes refused", flush=True)
     return 0 if summary.success else 1

@@ -159,6 +159,13 @@ class Supervisor:
         self.ticks = 0
         self.stop_handled_at: dict[int, tuple[int, float]] = {}  # cid -> (tick, sim time) of controller.stop
         self.stop_walls: dict[int, dict[str, float]] = {}  # cid -> wall times: handled, at rest (benchmarks)
+        self.submitted_tick: dict[int, int] = {}  # cid -> executive ticks done when it arrived
+        # Lockstep (``keizoku robot --lockstep``): called inside the tick when the robot waits on the
+        # operator; returns once there is something to handle (False: go on without). The world is
+        # held meanwhile, so the operator's answer takes effect in the tick the robot asked in, as
+        # the next child of a mission's Sequence would: a run is the same however long the
+        # operator took, and, at the same decision points, the same as the autonomous run.
+        self.wait_for_operator: Callable[[], bool] | None = None
 
     # --- building ------------------------------------------------------------------------------
     def build_mission(self) -> Mission:
@@ -167,7 +174,11 @@ class Supervisor:
                        description=f"{self.mission.name} under operator commands", scene=self.mission.scene,
                        max_seconds=max(self.mission.max_seconds, 3600.0),
                        module=type("TeleopTree", (), {"build_tree": staticmethod(self.build_root),
-                                                      "TARGETS": getattr(self.mission.module, "TARGETS", None)}),
+                                                      "TARGETS": getattr(self.mission.module, "TARGETS", None),
+                                                      # where the recognisers look (without it a
+                                                      # whole-map search may take a wall for the valve)
+                                                      "TARGET_REGIONS": getattr(self.mission.module,
+                                                                                "TARGET_REGIONS", None)}),
                        skills=self.mission.skills)
 
     def build_root(self, context: MissionContext) -> py_trees.behaviour.Behaviour:
@@ -189,6 +200,7 @@ class Supervisor:
         """A verified command (any thread); handled at the next executive tick."""
         with self._lock:
             self._inbox.append((int(cid), text, 0.0))
+            self.submitted_tick[int(cid)] = self.ticks
 
     def refuse(self, cid: int | None, text: str, reason: str) -> CommandRecord | None:
         """A command refused before parsing (bad envelope): recorded as rejected if it has an id."""
@@ -203,7 +215,7 @@ class Supervisor:
         with self._lock:
             if lost and not self.link_lost:
                 log.warning("operator link lost: pausing at the end of the step")
-                self._inbox.append((-1, "pause", 0.0))
+                self._inbox.append((-1, "pause", 0.0))  # as submit_internal("pause"), under this lock
             self.link_lost = lost
 
     def propose(self, kind: str, text: str, footsteps: list[tuple[float, float, float]] | None = None,
@@ -223,20 +235,52 @@ class Supervisor:
         """A stop or pause is waiting for the robot to come to rest."""
         return bool(self._stops)
 
+    def awaiting_operator(self) -> bool:
+        """Nothing runs, and nothing will until the operator answers: a proposal waits, the robot
+        is paused, or no task or motion runs in a mission not yet done (stopped, at rest).
+
+        A lockstep run holds the simulator here (see :attr:`wait_for_operator`).
+        """
+        return self.root is not None and self.root.status is Status.RUNNING and self._idle()
+
+    def _idle(self) -> bool:
+        if self.ticks < 1 or self.abort_reason is not None or self._stops:
+            return False
+        if self.has_inbox():
+            return False
+        if self.proposal is not None:
+            return self.proposal.answer is None  # answered: the decision point goes on at its next tick
+        return self.paused or (self.task is None and self.motion is None)
+
+    def has_inbox(self) -> bool:
+        with self._lock:
+            return bool(self._inbox)
+
+    def submit_internal(self, what: str) -> None:
+        """The robot's own ``pause`` (the link is lost) or ``abort`` (interrupted on the robot)."""
+        with self._lock:
+            self._inbox.append((-1, what, 0.0))
+
     def running_command(self) -> int:
         for slot in (self.task, self.motion):
             if slot is not None:
                 return slot.record.id
         return 0
 
-    def process(self) -> None:
-        """Handle every command that arrived since the last tick."""
-        self.ticks += 1
-        with self._lock:
+    def process(self, new_tick: bool = True) -> None:
+        """Handle every command that arrived since the last tick (``new_tick`` False: again within
+        this tick, after a lockstep wait)."""
+        with self._lock:  # the count and the inbox together: a command submitted at tick k is handled at k + 1
+            self.ticks += int(new_tick)
             inbox, self._inbox = list(self._inbox), deque()
         for cid, text, _ in inbox:
-            if cid < 0:  # internal (lost link)
-                self._pause(None)
+            if cid < 0:  # the robot's own: the link is lost, or an interrupt on the robot
+                if text == "abort":
+                    self.controller.halt()
+                    self._halt_slots("aborted on the robot")
+                    self.abort_reason = "aborted on the robot"
+                else:
+                    self._pause(None)
                 continue
             rec = self.book.receive(cid, text, self.now)
             try:
@@ -248,6 +292,10 @@ class Supervisor:
                 self._dispatch(cmd, rec)
             except CommandError as exc:
                 self.book.set(cid, CommandState.REJECTED, self.now, str(exc))
+            except Exception as exc:  # a command must never take the executive down with it
+                log.exception("command %d %r failed to dispatch", cid, text)
+                msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                self.book.set(cid, CommandState.REJECTED, self.now, f"{cmd.text}: {msg}")
 
     def _dispatch(self, cmd: Command, rec: CommandRecord) -> None:
         k, cid, now = cmd.kind, rec.id, self.now
@@ -359,8 +407,10 @@ class Supervisor:
         try:
             node = factory(**args)
             check_tree(node, self.mission.source)
-        except TypeError as exc:
+        except (TypeError, ValueError) as exc:  # a bad argument: an unknown place or target
             raise CommandError(f"{key}: {exc}") from None
+        if by_operator and self.proposal is not None and self.proposal.kind == "task_transition":
+            self.proposal = None  # the operator's task command answers the robot's proposed next task
         if rec is None:
             self._robot_ids += 1
             rec = self.book.receive(ROBOT_IDS | self._robot_ids, f"{key} (robot)", self.now)
@@ -487,11 +537,26 @@ class CommandedTasks(py_trees.composites.Composite):
             self.initialise()
         sup.now = sup.context.skill_context.now
         sup.process()
-        for child in list(self.children):
-            if sup.paused and (sup.head is None or child is not sup.head.node):
+        ticked: set[int] = set()
+        new = Status.RUNNING
+        for _ in range(8):  # a few rounds at most
+            for child in list(self.children):
+                if id(child) in ticked:
+                    continue
+                ticked.add(id(child))
+                if sup.paused and (sup.head is None or child is not sup.head.node):
+                    continue
+                yield from child.tick()
+            new = sup.collect()
+            if new is not Status.RUNNING:
+                break
+            # What collect started (the next task at full autonomy) runs in this tick, as the next
+            # child of a Sequence does; so does what the operator's answer starts after a lockstep wait.
+            if not all(id(c) in ticked for c in self.children):
                 continue
-            yield from child.tick()
-        new = sup.collect()
+            if not (sup._idle() and sup.wait_for_operator is not None and sup.wait_for_operator()):
+                break
+            sup.process(new_tick=False)
         if new is Status.FAILURE:
             self.reason = sup.abort_reason or "failed"
         if new is not Status.RUNNING:
