@@ -575,7 +575,7 @@ class RobotKinematics:
         self._lv_B9 = np.ascontiguousarray(B[order].reshape(-1, 9).T)
         self._lv_P9 = np.ascontiguousarray(P[order][:, :3, :3].reshape(-1, 9).T)
         ends = np.cumsum([2] + [len(lv) for lv in self._levels])
-        self._lv_slices = [(int(ends[i]), int(ends[i + 1]), self._lv_index[self._parents[lv]])
+        self._lv_slices = [(int(ends[i]), int(ends[i + 1]), _parent_rows(self._lv_index[self._parents[lv]]))
                            for i, lv in enumerate(self._levels)]
         # Link shapes: constant transforms from their parent joint's frame.
         rows, parents = [], []
@@ -644,7 +644,11 @@ class RobotKinematics:
         if T_base is not None:
             T[:, :2] = np.asarray(T_base, dtype=float)[:, None]
         for a, b, parents in self._lv_slices:  # children after parents; the root is base_link (or T_base)
-            np.matmul(T[:, parents], local[:, a - 2:b - 2], out=T[:, a:b])
+            if isinstance(parents, int):  # one parent shared by the level: a broadcast view
+                top = np.broadcast_to(T[:, parents:parents + 1], (S, b - a, 4, 4))
+            else:  # a slice (consecutive parents: a view) or the rows to gather
+                top = T[:, parents]
+            np.matmul(top, local[:, a - 2:b - 2], out=T[:, a:b])
         return T[:, self._lv_index]
 
     def frames_from(self, joint_T: np.ndarray, name: str) -> np.ndarray:
@@ -680,6 +684,18 @@ class RobotKinematics:
             centres[i, L], rot[i, L], half[i, L] = Tc[:3, 3], Tc[:3, :3], np.asarray(obj.size) / 2 + margin
         return BodyShapes(centres, rot, half, np.append(self._shape_cyl, False),
                           np.append(np.zeros(L, bool), True))
+
+
+def _parent_rows(parents: np.ndarray) -> int | slice | np.ndarray:
+    """How a tree level reads its parents' poses in :meth:`RobotKinematics.joint_poses`: the row
+    shared by all, a slice of consecutive rows, else the index array (the products see the same
+    4 x 4 operands either way; views save the gathered copies)."""
+    parents = np.asarray(parents, dtype=np.int64)
+    if parents.size > 1 and np.all(parents == parents[0]):
+        return int(parents[0])
+    if parents.size and np.array_equal(parents, np.arange(parents[0], parents[0] + parents.size)):
+        return slice(int(parents[0]), int(parents[0]) + parents.size)
+    return parents
 
 
 def lidar_pose(q_joints: np.ndarray, T_odom_base: np.ndarray, model: RobotKinematics) -> np.ndarray:
@@ -783,14 +799,16 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
             near = r <= reach[:, None]
         near &= ok
         near = np.flatnonzero(near)
-        ulo, uhi = blo.astype(np.float32), bhi.astype(np.float32)
+        ulo, uhi = blo.T.astype(np.float32), bhi.T.astype(np.float32)  # (3, S)
         sn = near // n
-        xn, yn, zn = np.take(X, near), np.take(Y, near), np.take(Z, near)
-        cand = near[(xn >= ulo[sn, 0]) & (xn <= uhi[sn, 0]) & (yn >= ulo[sn, 1]) & (yn <= uhi[sn, 1])
-                    & (zn >= ulo[sn, 2]) & (zn <= uhi[sn, 2])]
+        pn = np.empty((3, near.size), np.float32)
+        for i, a in enumerate((X, Y, Z)):
+            np.take(a, near, out=pn[i], mode="clip")  # valid indices; "clip" writes out unbuffered
+        inb = _in_boxes(pn, np.take(ulo, sn, axis=1), np.take(uhi, sn, axis=1))  # each return vs its scan's box
+        cand = near[inb]
         if cand.size:
             sc = cand // n
-            p = np.stack([np.take(X, cand), np.take(Y, cand), np.take(Z, cand)], axis=1).astype(float)
+            p = pn[:, inb].T.astype(float)
             if along_beam > 0:
                 d = np.einsum("ci,cij->cj", cs[cand % n], M[sc])  # unit beam directions
                 probe = p + d * along_beam
@@ -1329,9 +1347,9 @@ class VoxelMap:
         k = uniq.size
         off, n_old = _unpack_state(np.take(self._state, uniq))
         cnt = np.bincount(grp, minlength=k)
-        mean = np.empty((3, k))
-        for i in range(3):
-            mean[i] = np.bincount(grp, scaled[i], minlength=k)
+        mean = np.zeros((3, k))
+        for i in range(3):  # the sums bincount(grp, scaled[i]) makes, in the same order, in ~half the time
+            np.add.at(mean[i], grp, scaled[i])
         mean /= cnt.astype(float)  # once, not a cast per axis (the same division)
         n_old = n_old.astype(np.int64)
         # Saturated voxels get no weight (their centroid and count stay): cheaper than splitting
@@ -1750,8 +1768,12 @@ class HeightGrid:
         top = z >= gmax[g] - self.band
         gt, zt = g[top], z[top]
         nb = np.bincount(gt, minlength=k).astype(float)
-        mb = np.bincount(gt, zt, minlength=k) / nb
-        m2b = np.maximum(np.bincount(gt, zt * zt, minlength=k) - nb * mb * mb, 0.0)
+        # Weighted sums with add.at: bincount's sums, element by element in the same order, faster.
+        sz, szz = np.zeros(k), np.zeros(k)
+        np.add.at(sz, gt, zt)
+        np.add.at(szz, gt, zt * zt)
+        mb = sz / nb
+        m2b = np.maximum(szz - nb * mb * mb, 0.0)
         if self._shared:  # copy-on-write: a snapshot holds the current arrays
             self._unshare()
         flat_mean, flat_m2, flat_n = self.mean.reshape(-1), self.m2.reshape(-1), self.samples.reshape(-1)
