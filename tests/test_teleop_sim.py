@@ -1,5 +1,6 @@
 """The supervisor on the simulated robot, in process and across two processes over Zenoh on loopback."""
 
+import json
 import os
 import socket
 import subprocess
@@ -14,6 +15,11 @@ from keizoku.executive.teleop.supervisor import Supervisor
 from keizoku.sim.backend import SimBackend
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("teleop")]
+
+# At rest within one step of a stop: the step in flight (a single support, 0.7 s, after up to a
+# double support, 0.21 s) and the halt's shorter final double support (0.49 s): 1.4 s, the link
+# benchmark's 1.5 s target.
+STOP_TO_REST_S = 1.5
 
 
 def _until(runner, pred, seconds):
@@ -98,7 +104,7 @@ def test_robot_and_operator_in_two_processes(tmp_path):
     robot = subprocess.Popen(
         [sys.executable, "-m", "keizoku.cli", "robot", "--mission", "walk_to_goal", "--listen", ep,
          "--key-file", str(key_file), "--scene", "flat", "--no-sensors", "--stepped",
-         "--summary", str(tmp_path / "s.json")],
+         "--summary", str(tmp_path / "s.json"), "--events", str(tmp_path / "events.json")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "MUJOCO_GL": "egl"})
     client = None
     try:
@@ -119,14 +125,97 @@ def test_robot_and_operator_in_two_processes(tmp_path):
         assert "replayed" in reasons and "forged" in reasons
         assert client.commands[cid].state == "finished"
         assert not client.state.flags & {"walking"}
+        # oversized and malformed envelopes are refused with reasons too; signed commands the robot
+        # cannot parse or has no such task for are rejected with theirs, and the robot goes on
+        client.send_raw(b"\x95" + b"x" * 300)
+        client.send_raw(b"\xc1" * 40)
+        client.wait_for(lambda c: len(c.refusals) >= 4, 30)
+        reasons = " ".join(r for _, _, r in client.refusals)
+        assert "oversized" in reasons and "malformed" in reasons
+        client.check = False  # send what the console's own parse would have caught
+        bad = {client.send("fly to the moon"): "unknown command", client.send("turn valve"): "has no 'turn valve'"}
+        for bid, why in bad.items():
+            seen = client.wait(bid, timeout=60)
+            assert seen.state == "rejected" and why in seen.reason, seen
+        # stop while walking: handed to the controller in the first executive tick after it
+        # arrived, the walk at rest within about a step (the robot's sim-time figures, --events)
+        wid = client.send("forward 3 m")
+        client.wait_for(lambda c: c.state is not None and "walking" in c.state.flags, 60)
+        t = client.state.t
+        client.wait_for(lambda c: c.state.t > t + 2.0, 60)  # into steady walking: a foot in the air
+        sid = client.send("stop")
+        assert client.wait(sid, timeout=60).state == "finished"
+        assert client.wait(wid, timeout=60).state == "failed"
+        assert client.commands[wid].reason == "stopped by the operator"
+        assert 0.1 < client.state.x - 0.4 < 2.5 and "fallen" not in client.state.flags  # stopped short of 3 m
         cid = client.send("abort")
         assert client.wait(cid, timeout=60).state == "finished"
         out, _ = robot.communicate(timeout=120)
-        assert "2 envelopes refused" in out
+        assert "4 envelopes refused" in out
         peak = float(out.split("peak ")[1].split(" bit/s")[0])
         assert 0 < peak <= 9600
+        stop = json.loads((tmp_path / "events.json").read_text())["stops_sim"][str(sid)]
+        assert stop["handled_tick"] == stop["submitted_tick"] + 1
+        assert 0.0 < stop["rest_sim_s"] <= STOP_TO_REST_S, stop
     finally:
         if client is not None:
             client.close()
         if robot.poll() is None:
             robot.kill()
+
+
+def test_lost_link_pauses_at_the_end_of_the_step_and_waits_for_resume():
+    """The operator vanishes mid-walk (no commands, no heartbeats): after LINK_TIMEOUT_S the robot
+    ends its step, stands and waits; a reconnected operator resumes it. Paced to the wall clock,
+    as `keizoku robot` runs by default, so the link's timeout is seconds of walking."""
+    import time
+
+    from keizoku.executive.link.operator import OperatorClient
+    from keizoku.executive.link.robot import LINK_TIMEOUT_S, RobotLink
+
+    key = bytes(range(32))
+    sup = Supervisor(load_mission("walk_to_goal"), autonomy="high")
+    runner = Runner(sup.build_mission(), backend=SimBackend(scene="flat", seed=0, lidar=False, camera=False),
+                    realtime=True)
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    link = RobotLink(runner, sup, key, ep)
+    clients = []
+
+    def step_until(pred, wall_s):
+        t_end = time.time() + wall_s
+        while not pred():
+            assert time.time() < t_end, "timed out"
+            link.step()
+
+    try:
+        clients.append(OperatorClient(key, ep))
+        step_until(lambda: clients[0].state is not None and clients[0].state.controller == "standing", 60)
+        cid = clients[0].send("forward 5 m")
+        step_until(lambda: runner.controller.gait.walking, 30)
+        x0 = sup._stance_in_map()[0]
+        t_walk = runner.now
+        step_until(lambda: runner.now > t_walk + 1.5, 30)
+        clients.pop().close()  # the operator is gone
+        t_gone = time.time()
+        step_until(lambda: sup.link_lost, 30)
+        assert time.time() - t_gone > LINK_TIMEOUT_S - 1.0  # the last heartbeat was up to 1 s before
+        t_lost = runner.now
+        step_until(lambda: sup.book.records[cid].state.final and sup.controller.at_rest(), 30)
+        assert runner.now - t_lost <= STOP_TO_REST_S + 0.1  # the step ended, then rest (+ the tick it waited)
+        rec = sup.book.records[cid]
+        assert rec.state is CommandState.FAILED and rec.reason == "paused: link lost"
+        assert sup.paused and not sup.controller.fallen
+        x_rest = sup._stance_in_map()[0]
+        assert 0.1 < x_rest - x0 < 4.0  # it had walked, and stopped well short of the goal
+        t_rest = runner.now
+        step_until(lambda: runner.now > t_rest + 2.0, 30)  # it waits where it stands
+        assert sup._stance_in_map()[0] == pytest.approx(x_rest, abs=0.01) and not sup.controller.walking
+        clients.append(OperatorClient(key, ep))  # the link is back: the operator resumes
+        rid = clients[0].send("resume")
+        step_until(lambda: rid in sup.book.records and sup.book.records[rid].state.final, 30)
+        assert sup.book.records[rid].state is CommandState.FINISHED and not sup.paused and not sup.link_lost
+    finally:
+        for c in clients:
+            c.close()
+        link.close()
+        runner.close()
