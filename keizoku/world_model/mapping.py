@@ -393,10 +393,10 @@ def _cull_groups(carried: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class _ShapeBounds:
     """Axis-aligned bounds of one batch's shapes at three levels, for :func:`_inside_pairs`.
 
-    ``lo``/``hi``: (S, k, 3) per shape; ``glo``/``ghi``: (3, G, S) per cull group of consecutive
+    ``lo``/``hi``: (3, S * k) per shape, axis-major (shape ``s * k + j`` of scan ``s``); ``glo``/``ghi``: (3, G, S) per cull group of consecutive
     shapes (``start``, ``size``: (G,) where each group lies on the shape axis); ``ulo``/``uhi``:
-    (S, 3) per scan. Absent shapes (negative half extents) are left out of the group and scan
-    bounds (an all-absent group has an empty box: +inf / -inf). The group bounds are axis-major
+    (S, 3) per scan. Absent shapes (negative half extents) have an empty box (+inf / -inf) at
+    every level, so they are left out of the group and scan bounds. The group bounds are axis-major
     with scans last: gathered per candidate point, every comparison then runs along the points
     (long loops, not 3- or G-element ones).
     """
@@ -451,16 +451,16 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     first = np.cumsum(size) - size
     pk = b.start[pg][rep] + (np.arange(rep.size) - first[rep])
     pc = pc[rep]
-    ps = sc[pc]
-    q = pt[:, pc]
-    L, H = b.lo[ps, pk].T, b.hi[ps, pk].T  # (3, pairs) views
-    ok = _in_boxes(q, L, H)
-    pc, pk, ps = pc[ok], pk[ok], ps[ok]
+    S, k = shapes.half.shape[:2]
+    f = sc[pc] * k + pk  # the pair's shape, flat (scan-major) index
+    # Axis-major gathers along one axis: rows of the pairs, not (pairs, 3) fancy-index blocks.
+    ok = _in_boxes(np.take(pt, pc, axis=1), np.take(b.lo, f, axis=1), np.take(b.hi, f, axis=1))
+    pc, pk, f = pc[ok], pk[ok], f[ok]
     if pc.size == 0:
         return inside, carried
-    d = p[pc] - shapes.centres[ps, pk]
-    local = np.einsum("pj,pji->pi", d, shapes.rotations[ps, pk])  # R^T d
-    h = shapes.half[ps, pk]
+    d = p[pc] - np.take(shapes.centres.reshape(S * k, 3), f, axis=0)
+    local = np.einsum("pj,pji->pi", d, np.take(shapes.rotations.reshape(S * k, 3, 3), f, axis=0))  # R^T d
+    h = np.take(shapes.half.reshape(S * k, 3), f, axis=0)
     a = np.abs(local)
     hit = (a[:, 0] <= h[:, 0]) & (a[:, 1] <= h[:, 1]) & (a[:, 2] <= h[:, 2])
     hit &= ~shapes.cylinder[pk] | (local[:, 0] ** 2 + local[:, 1] ** 2 <= h[:, 0] ** 2)
@@ -474,13 +474,18 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
 def _union_bounds(shapes: BodyShapes) -> _ShapeBounds:
     """Per-shape bounds (S, k, 3), per cull group and their per-scan union (S, 3) over present shapes."""
     lo, hi = shapes.aabb()
-    present = (shapes.half[..., 0] >= 0)[..., None]
+    absent = shapes.half[..., 0] < 0
+    if absent.any():  # an absent shape (an empty carried slot) bounds nothing: an empty box
+        lo[absent] = np.inf
+        hi[absent] = -np.inf
     start, size = _cull_groups(shapes.carried)
-    glo = np.minimum.reduceat(np.where(present, lo, np.inf), start, axis=1)
-    ghi = np.maximum.reduceat(np.where(present, hi, -np.inf), start, axis=1)
     t = (2, 1, 0)
-    return _ShapeBounds(lo, hi, np.ascontiguousarray(glo.transpose(t)), np.ascontiguousarray(ghi.transpose(t)),
-                        start, size, glo.min(axis=1), ghi.max(axis=1))
+    glo = np.ascontiguousarray(np.minimum.reduceat(lo, start, axis=1).transpose(t))  # (3, G, S)
+    ghi = np.ascontiguousarray(np.maximum.reduceat(hi, start, axis=1).transpose(t))
+    S, k = lo.shape[:2]
+    lo_t = np.ascontiguousarray(lo.transpose(t[0], 0, 1)).reshape(3, S * k)
+    hi_t = np.ascontiguousarray(hi.transpose(t[0], 0, 1)).reshape(3, S * k)
+    return _ShapeBounds(lo_t, hi_t, glo, ghi, start, size, glo.min(axis=1).T, ghi.max(axis=1).T)
 
 
 def inside_shapes(points: np.ndarray, scan_index: np.ndarray, shapes: BodyShapes) -> tuple[np.ndarray, np.ndarray]:
