@@ -8,7 +8,9 @@ client in this process, over Zenoh on a loopback TCP endpoint. Figures:
 * ``command_rtt_ms``: a command that does nothing physical (``autonomy high``) from the operator's
   send to its ``finished`` state back on the console (median of ``n_rtt``);
 * ``stop_ack_s``: the operator's ``stop`` (sent while walking) to the robot handing it to the
-  controller (the robot's wall clock: same machine);
+  controller (the robot's wall clock: same machine). The link hands a verified stop to the
+  controller before the next control tick; the supervisor's next executive tick (<= 0.1 s of
+  sim time later) halts the skills and reports the stop's lifecycle;
 * ``stop_to_rest_s``: the operator's ``stop`` to the robot at rest (its step finished, standing).
 
 Targets: ``stop_ack_s`` <= 0.1, ``stop_to_rest_s`` <= 1.5.

@@ -7,6 +7,8 @@
   against the narrowband budget it arrived on, verified (key, sequence, age, size: anything
   refused is answered with its reason and never reaches the executive) and queued for the
   supervisor, which handles it at the next executive tick;
+* hands a verified ``stop``, ``pause`` or ``abort`` to the controller before the next control
+  tick (the gait ends its step), the supervisor's next executive tick doing the rest;
 * sends one telemetry frame every 0.1 s of wall time within the 9600 bit/s budget: the state
   preview at 10 Hz, changed command states at 5 Hz (and at once for stop), joints, torques and
   temperatures at 1 Hz, the pending proposal at 1 Hz; a frame that does not fit waits and the
@@ -38,6 +40,7 @@ from keizoku.executive.link import telemetry as tm
 from keizoku.executive.link.channel import Broadband, Narrowband
 from keizoku.executive.link.envelope import EnvelopeRejected, EnvelopeVerifier
 from keizoku.executive.link.transport import keys, open_session, subscribe
+from keizoku.executive.teleop.commands import CommandError, parse
 from keizoku.executive.teleop.supervisor import Supervisor
 
 log = logging.getLogger("keizoku.link")
@@ -48,6 +51,13 @@ JOINTS_PERIOD_S = 1.0
 PROPOSAL_PERIOD_S = 1.0
 LINK_TIMEOUT_S = 3.0
 HEARTBEAT = ""  # an empty signed command: the operator is there
+
+
+def _preempts(text: str) -> bool:
+    try:
+        return parse(text).preempts
+    except CommandError:
+        return False
 
 
 class RobotLink:
@@ -74,6 +84,7 @@ class RobotLink:
         self.held_s = 0.0  # lockstep: wall time the simulator was held waiting on the operator
         if self.lockstep:
             supervisor.wait_for_operator = self.wait_for_operator
+        self._urgent: list[int] = []  # ids of verified stop/pause/abort commands to halt on now
         self.verifier = EnvelopeVerifier(key)
         self.uplink = Narrowband()  # operator -> robot
         self.downlink = Narrowband()  # robot -> operator
@@ -110,6 +121,9 @@ class RobotLink:
             self.supervisor.set_link_lost(False)
         if v.text == HEARTBEAT:
             return
+        if _preempts(v.text):  # stop/pause/abort reach the controller before the next control tick
+            with self._lock:
+                self._urgent.append(v.seq)
         if self.lockstep:
             with self._lock:
                 self._held.append((v.seq, v.text))
@@ -234,6 +248,11 @@ class RobotLink:
         return True
 
     def step(self) -> None:
+        if self._urgent:
+            with self._lock:
+                urgent, self._urgent = self._urgent, []
+            for cid in urgent:
+                self.supervisor.halt_now(cid)
         if self.lockstep:
             self._hand_over()
         self.runner.step()

@@ -79,7 +79,9 @@ def _run(args: argparse.Namespace) -> int:
             "uplink_peak_bit_per_s": link.uplink.peak_bits_per_s(),
             "frames_sent": link.frames_sent, "refused": link.refused, "held_s": link.held_s,
             "stops_sim": {str(cid): {"submitted_tick": sup.submitted_tick.get(cid), "handled_tick": tick,
-                                     "handled_sim_s": t, "rest_sim_s": sup.stop_walls.get(cid, {}).get("rest_sim_s")}
+                                     "handled_sim_s": t,
+                                     "halted_sim_s": sup.stop_walls.get(cid, {}).get("halted_sim_s", t),
+                                     "rest_sim_s": sup.stop_walls.get(cid, {}).get("rest_sim_s")}
                           for cid, (tick, t) in sup.stop_handled_at.items()},
             "commands": {str(r.id): {"text": r.text, "state": r.state.value, "reason": r.reason,
                                      "history_sim_s": r.history} for r in sup.book.records.values()}}, indent=1))

@@ -160,6 +160,7 @@ class Supervisor:
         self.stop_handled_at: dict[int, tuple[int, float]] = {}  # cid -> (tick, sim time) of controller.stop
         self.stop_walls: dict[int, dict[str, float]] = {}  # cid -> wall times: handled, at rest (benchmarks)
         self.submitted_tick: dict[int, int] = {}  # cid -> executive ticks done when it arrived
+        self._halted_early: set[int] = set()  # stops the link handed to the controller on arrival
         # Lockstep (``keizoku robot --lockstep``): called inside the tick when the robot waits on the
         # operator; returns once there is something to handle (False: go on without). The world is
         # held meanwhile, so the operator's answer takes effect in the tick the robot asked in, as
@@ -252,6 +253,17 @@ class Supervisor:
             return self.proposal.answer is None  # answered: the decision point goes on at its next tick
         return self.paused or (self.task is None and self.motion is None)
 
+    def halt_now(self, cid: int) -> None:
+        """An operator's ``stop``/``pause``/``abort`` as it arrives: the controller halts now (the
+        gait ends its step), without waiting for the next executive tick, which does the rest
+        (halts the skills, the command's lifecycle). Call it between control ticks (the link's loop)."""
+        if self.context is None:
+            return
+        self.controller.halt()
+        with self._lock:
+            self._halted_early.add(int(cid))
+            self.stop_walls[int(cid)] = {"handled": time.time(), "halted_sim_s": self.context.skill_context.now}
+
     def has_inbox(self) -> bool:
         with self._lock:
             return bool(self._inbox)
@@ -312,6 +324,8 @@ class Supervisor:
             self.book.set(cid, CommandState.FINISHED, now)
         elif k is Kind.ABORT:
             self.controller.halt()
+            with self._lock:
+                self._halted_early.discard(cid)
             self._halt_slots("aborted by the operator")
             self.abort_reason = "aborted by the operator"
             self.book.set(cid, CommandState.FINISHED, now)
@@ -360,9 +374,13 @@ class Supervisor:
             self.proposal = None
 
     def _stop(self, rec: CommandRecord, keep_task: bool) -> None:
-        self.controller.halt()  # handed to the controller in this executive tick: rest within a step
+        with self._lock:
+            early = rec.id in self._halted_early
+            self._halted_early.discard(rec.id)
+        if not early:  # handed to the controller in this executive tick (at the latest): rest within a step
+            self.controller.halt()
+            self.stop_walls[rec.id] = {"handled": time.time()}
         self.stop_handled_at[rec.id] = (self.ticks, self.now)
-        self.stop_walls[rec.id] = {"handled": time.time()}
         self.book.set(rec.id, CommandState.STARTED, self.now)
         self._halt_slots("stopped by the operator", keep_task=keep_task)
         self.book.set(rec.id, CommandState.RUNNING, self.now, "stopping at the end of the step")
@@ -487,7 +505,8 @@ class Supervisor:
                 self.book.set(cid, CommandState.FINISHED, self.now, "at rest")
                 if cid in self.stop_walls:
                     self.stop_walls[cid]["rest"] = time.time()
-                    self.stop_walls[cid]["rest_sim_s"] = self.now - self.stop_handled_at[cid][1]
+                    halted = self.stop_walls[cid].get("halted_sim_s", self.stop_handled_at[cid][1])
+                    self.stop_walls[cid]["rest_sim_s"] = self.now - halted  # from the controller's halt
                 self._stops.remove(cid)
         for attr in ("task", "motion", "head"):
             slot = getattr(self, attr)
