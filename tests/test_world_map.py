@@ -707,3 +707,129 @@ def test_maps_are_identical_whether_snapshots_are_held_or_released():
     assert np.array_equal(a.cloud._seen, b.cloud._seen)
     for f in ("observed", "m2", "count", "samples", "height"):
         assert np.array_equal(getattr(a.heightmap, f), getattr(b.heightmap, f), equal_nan=True)
+
+
+def _reference_lookup_or_insert(table: np.ndarray, keys_of: list[int], batch: np.ndarray) -> tuple[list[int], list[int]]:
+    """Plain one-cell-per-round linear probing with the index's numbering rule, in Python.
+
+    Every unresolved key reads one cell per round (all from their home cell); a key stops at
+    itself or at an empty cell. Absent keys claim their cells in the order they were reported
+    (by probe count, then batch position): the last claimant of a cell wins, copies of its key
+    share the new slot, other keys probe on from the next cell.
+    """
+    bits = int(table.size).bit_length() - 1
+    mask = table.size - 1
+    golden = 0x9E3779B97F4A7C15
+    home = [((int(k) * golden) & ((1 << 64) - 1)) >> (64 - bits) for k in batch]
+    slots = [-1] * len(batch)
+    pending = [(i, home[i]) for i in range(len(batch))]
+    new: list[int] = []
+    while pending:
+        absent = []  # (probes, order, index, cell)
+        for order, (i, p) in enumerate(pending):
+            r = 0
+            while True:
+                s = int(table[p])
+                if s < 0:
+                    absent.append((r, order, i, p))
+                    break
+                if keys_of[s] == int(batch[i]):
+                    slots[i] = s
+                    break
+                p, r = (p + 1) & mask, r + 1
+        absent.sort()
+        winner: dict[int, int] = {}
+        for _, _, i, p in absent:
+            winner[p] = i  # the last claimant of a cell wins
+        numbered = {}
+        for _, _, i, p in absent:
+            if winner[p] == i:
+                numbered[p] = len(keys_of)
+                keys_of.append(int(batch[i]))
+                new.append(int(batch[i]))
+        for p, s in numbered.items():
+            table[p] = s
+        pending = []
+        for _, _, i, p in absent:
+            if int(batch[i]) == int(batch[winner[p]]):
+                slots[i] = numbered[p]
+            else:
+                pending.append((i, (p + 1) & mask))
+    return slots, new
+
+
+def test_voxel_index_numbers_new_slots_as_plain_probing_rounds():
+    """The vectorised index (home-cell round, probe rounds, scalar tail, claims) gives the slots,
+    the new keys' order and the table of plain one-cell rounds: the order new voxels get slots
+    in is part of the map (snapshots, planes' sampling), so every fast path must keep it."""
+    rng = np.random.default_rng(3)
+    pool = rng.integers(0, 1 << 40, 1500)
+    batches = [pool[rng.integers(0, min(300 * (i + 1), pool.size), 700)] for i in range(5)]  # re-observed + new + copies
+    batches.append(np.r_[batches[0][:50], batches[0][:50]])
+    for load in (0.25, 0.9):  # short and long probe runs
+        idx = M.VoxelIndex(capacity=1 << 11, max_load=load)
+        ref_table, ref_keys = None, []
+        for b in batches:
+            slots, new = idx.lookup_or_insert(b, idx.size)
+            if ref_table is None or ref_table.size != idx.table.size:  # grown: rehash the reference alike
+                ref_table = np.full(idx.table.size, -1, np.int64)
+                todo = [(s, ((k * 0x9E3779B97F4A7C15) & ((1 << 64) - 1)) >> (64 - idx.bits)) for s, k in enumerate(ref_keys)]
+                while todo:  # rounds: every key tries its cell, the last claimant of a free cell wins
+                    claim = {p: s for s, p in todo if ref_table[p] < 0}
+                    for p, s in claim.items():
+                        ref_table[p] = s
+                    todo = [(s, (p + 1) & idx.mask) for s, p in todo if claim.get(p) != s]
+            want_slots, want_new = _reference_lookup_or_insert(ref_table, ref_keys, b)
+            assert slots.tolist() == want_slots and new.tolist() == want_new
+            assert np.array_equal(idx.table, ref_table)
+        assert np.array_equal(idx.lookup(pool), np.array([ref_keys.index(k) if k in ref_keys else -1 for k in pool.tolist()]))
+
+
+def test_heightmap_merge_matches_the_plain_formulas():
+    """HeightGrid.insert (in-place merge, add.at sums, typed writes) against the plain expressions
+    (bincount sums, nested where) on batches that replace, keep and merge cells, bit for bit."""
+    rng = np.random.default_rng(7)
+    g = M.HeightGrid(0.02, 2.0, 0.05, recentre_distance=10.0, tile=0.5)
+    g.follow(np.zeros(2))
+    mean = np.full((g.n, g.n), np.nan, np.float32)
+    m2, samples, count = (np.zeros((g.n, g.n), t) for t in (np.float32, np.int32, np.int32))
+    seen_cases: set[str] = set()
+    for i in range(6):
+        xy = rng.uniform(-1.1, 1.1, (4000, 2))  # some outside the 2 m window
+        z = rng.normal(0.0, 0.01, 4000) + np.where(xy[:, 0] > 0.3, 0.1 * (i % 3), 0.0)  # steps up and down
+        pts = np.c_[xy, z]
+        keep = rng.random(4000) < 0.9
+        g.insert(pts, float(i), keep)
+        # The plain version of the same update.
+        col = np.floor(pts[:, 0] * 50.0).astype(np.int64) - g.origin_ij[0]
+        row = np.floor(pts[:, 1] * 50.0).astype(np.int64) - g.origin_ij[1]
+        ok = (col >= 0) & (col < g.n) & (row >= 0) & (row < g.n) & keep
+        cell, zz = (row * g.n + col)[ok], z[ok]
+        uniq, grp = np.unique(cell, return_inverse=True)
+        order = np.argsort([np.flatnonzero(cell == u)[-1] for u in uniq], kind="stable")  # group_ids' order
+        uniq, grp = uniq[order], np.argsort(order)[grp]
+        k = uniq.size
+        gmax = np.full(k, -np.inf)
+        np.maximum.at(gmax, grp, zz)
+        top = zz >= gmax[grp] - 0.05
+        gt, zt = grp[top], zz[top]
+        nb = np.bincount(gt, minlength=k).astype(float)
+        mb = np.bincount(gt, zt, minlength=k) / nb
+        m2b = np.maximum(np.bincount(gt, zt * zt, minlength=k) - nb * mb * mb, 0.0)
+        fm, f2, fn, fc = mean.reshape(-1), m2.reshape(-1), samples.reshape(-1), count.reshape(-1)
+        fc[uniq] = fc[uniq] + np.bincount(grp, minlength=k).astype(np.int32)
+        na, ma, m2a = fn[uniq].astype(float), fm[uniq].astype(float), f2[uniq].astype(float)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            replace = (na == 0) | (mb > ma + 0.05)
+            kept = ~replace & (mb < ma - 0.05)
+            merge = ~replace & ~kept
+            nsum, delta = na + nb, mb - ma
+            fn[uniq] = np.where(replace, nb, np.where(merge, nsum, na))
+            fm[uniq] = np.where(replace, mb, np.where(merge, ma + delta * nb / nsum, ma))
+            f2[uniq] = np.where(replace, m2b, np.where(merge, m2a + m2b + delta * delta * na * nb / nsum, m2a))
+        seen_cases |= {"replace"} if (replace & (na > 0)).any() else set()
+        seen_cases |= ({"keep"} if kept.any() else set()) | ({"merge"} if merge.any() else set())
+        for got, want in ((g.mean, mean), (g.m2, m2), (g.samples, samples), (g.count, count)):
+            assert np.array_equal(got, want, equal_nan=True)
+        g.snapshot()  # published: the next insert goes through the copy-on-write path
+    assert seen_cases == {"replace", "keep", "merge"}  # every branch of the merge was exercised

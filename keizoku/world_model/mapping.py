@@ -810,10 +810,11 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
         for i, a in enumerate((X, Y, Z)):
             np.take(a, near, out=pn[i], mode="clip")  # valid indices; "clip" writes out unbuffered
         inb = _in_boxes(pn, np.take(ulo, sn, axis=1), np.take(uhi, sn, axis=1))  # each return vs its scan's box
-        cand = near[inb]
+        sel = np.flatnonzero(inb)
+        cand = np.take(near, sel)
         if cand.size:
             sc = cand // n
-            p = pn[:, inb].T.astype(float)
+            p = np.take(pn, sel, axis=1).T.astype(float)
             if along_beam > 0:
                 d = np.einsum("ci,cij->cj", cs[cand % n], M[sc])  # unit beam directions
                 probe = p + d * along_beam
@@ -922,7 +923,7 @@ def group_ids(ids: np.ndarray, scratch: np.ndarray) -> tuple[np.ndarray, np.ndar
     pos = np.arange(ids.size, dtype=scratch.dtype)
     scratch[ids] = pos
     rep = scratch[ids] == pos
-    unique = ids[rep]
+    unique = np.compress(rep, ids)  # compress: ~2x faster than boolean indexing on scattered masks
     scratch[unique] = np.arange(unique.size, dtype=scratch.dtype)
     return unique, scratch[ids]
 
@@ -1076,12 +1077,16 @@ class VoxelIndex:
             hit = np.take(self.keys, s) == pk  # an empty cell reads the last key: masked below
             hit &= ~emp
             if hit.any():
-                slots[idx[hit]] = s[hit]
+                h = np.flatnonzero(hit)
+                slots[np.take(idx, h)] = np.take(s, h)
             if emp.any():
-                out_i.append(idx[emp])
-                out_p.append(pos[emp])
-            go = ~(hit | emp)
-            idx, pk, pos = idx[go], pk[go], (pos[go] + 1) & mask
+                e = np.flatnonzero(emp)
+                out_i.append(np.take(idx, e))
+                out_p.append(np.take(pos, e))
+            go = np.flatnonzero(~(hit | emp))  # indices, not boolean masks: ~2x faster gathers
+            idx, pk, pos = np.take(idx, go), np.take(pk, go), np.take(pos, go)
+            pos += 1
+            pos &= mask
         if idx.size:
             # The last few keys of long probe runs one by one: each vectorised round costs a dozen
             # numpy calls, more than a handful of scalar probes. Absent keys are reported in the
@@ -1762,16 +1767,17 @@ class HeightGrid:
         row += col
         cell, z = row, points[:, 2]
         if not ok.all():
-            cell, z = cell[ok], z[ok]
-            if len(z) == 0:
+            sel = np.flatnonzero(ok)  # one index for both: cheaper than two boolean-mask gathers
+            if sel.size == 0:
                 return
+            cell, z = np.take(cell, sel), np.take(z, sel)
         uniq, g = group_ids(cell, self._scratch)
         g = g.astype(np.intp)  # once: the bincounts and gathers below take intp
         k = uniq.size
         gmax = np.full(k, -np.inf)
         np.maximum.at(gmax, g, z)
-        top = z >= gmax[g] - self.band
-        gt, zt = g[top], z[top]
+        top = np.flatnonzero(z >= gmax[g] - self.band)
+        gt, zt = np.take(g, top), np.take(z, top)
         nb = np.bincount(gt, minlength=k).astype(float)
         # Weighted sums with add.at: bincount's sums, element by element in the same order, faster.
         sz, szz = np.zeros(k), np.zeros(k)
