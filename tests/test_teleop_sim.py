@@ -219,3 +219,55 @@ def test_lost_link_pauses_at_the_end_of_the_step_and_waits_for_resume():
             c.close()
         link.close()
         runner.close()
+
+
+def test_a_flood_of_forged_and_bad_commands_never_disturbs_the_robot():
+    """500 forged envelopes and 300 signed nonsense commands at once: every frame stays packable and
+    within the 9600 bit/s budget, the command states all reach the operator over the next frames,
+    refusals beyond the queue are counted, and the robot still obeys its operator."""
+    import time
+    import types
+
+    from keizoku.executive.link import telemetry as tm
+    from keizoku.executive.link.channel import Narrowband
+    from keizoku.executive.link.envelope import EnvelopeSigner
+    from keizoku.executive.link.robot import MAX_QUEUED_REFUSALS, RobotLink
+
+    key = bytes(range(32))
+    sup = Supervisor(load_mission("walk_to_goal"), autonomy="high")
+    runner = Runner(sup.build_mission(), backend=SimBackend(scene="flat", seed=0, lidar=False, camera=False))
+    link = RobotLink(runner, sup, key, f"tcp/127.0.0.1:{_free_port()}")
+    link.uplink = Narrowband(bits_per_s=1e9)  # a fat uplink, so the whole flood reaches the verifier
+    zenoh_pub, frames = link.pub, []
+    link.pub = types.SimpleNamespace(put=frames.append)  # keep what would go out on the link
+    try:
+        _until(runner, lambda: sup.ticks >= 1, 10)
+        mallory = EnvelopeSigner(b"not the deployment key at all", "operator")
+        for _ in range(500):
+            link._on_envelope(mallory.sign("stop")[1])  # what the Zenoh subscriber calls
+        operator = EnvelopeSigner(key, "operator")
+        ids = [operator.sign("fly")[0] for _ in range(300)]
+        for cid in ids:
+            sup.submit(cid, "fly")
+        ok_id, env = operator.sign("autonomy low")
+        link._on_envelope(env)
+        _until(runner, lambda: ok_id in sup.book.records and sup.book.records[ok_id].state.final, 1.0)
+        assert sup.book.records[ok_id].state is CommandState.FINISHED and not sup.controller.fallen
+        t0 = time.time()
+        for k in range(300):  # 30 s of the link's frames
+            link.publish(now=t0 + 0.1 * k)
+        seen = {}
+        refusals = 0
+        for f in frames:
+            for it in tm.unpack_frame(f):
+                if isinstance(it, tm.CommandStatus):
+                    seen[it.id] = (it.state, it.reason)
+                refusals += isinstance(it, tm.Refusal)
+        assert all(seen.get(c, ("?",))[0] == "rejected" and "unknown command" in seen[c][1] for c in ids)
+        assert seen[ok_id][0] == "finished"
+        assert refusals == MAX_QUEUED_REFUSALS and link.refusals_unreported == 500 - MAX_QUEUED_REFUSALS
+        assert link.downlink.peak_bits_per_s() <= 9600
+    finally:
+        link.pub = zenoh_pub
+        link.close()
+        runner.close()

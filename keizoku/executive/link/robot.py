@@ -51,6 +51,12 @@ JOINTS_PERIOD_S = 1.0
 PROPOSAL_PERIOD_S = 1.0
 LINK_TIMEOUT_S = 3.0
 HEARTBEAT = ""  # an empty signed command: the operator is there
+# Per frame, so a flood (of refusals: forged envelopes; of command states) never makes a frame
+# too big to pack (at most 255 items) or to send, and waits its turn instead; refusals beyond
+# MAX_QUEUED_REFUSALS are counted, not queued (the newest are kept).
+MAX_STATUS_ITEMS = 12
+MAX_REFUSAL_ITEMS = 4
+MAX_QUEUED_REFUSALS = 64
 
 
 def _preempts(text: str) -> bool:
@@ -94,7 +100,8 @@ class RobotLink:
         self.pub = self.session.declare_publisher(self.keys["nb"])
         self._sub = subscribe(self.session, self.keys["cmd"], self._on_envelope)
         self._lock = threading.Lock()
-        self._replies: list[tuple[int, str]] = []  # refusals to report (id, reason)
+        self._replies: deque[tuple[int, str]] = deque(maxlen=MAX_QUEUED_REFUSALS)  # refusals to report
+        self.refusals_unreported = 0  # dropped from a full queue
         self.last_valid = time.time()
         self.heard_from_operator = False
         self._t_frame = self._t_status = self._t_joints = self._t_proposal = 0.0
@@ -113,6 +120,7 @@ class RobotLink:
             self.refused.append(exc.reason)
             log.warning("refused a command envelope: %s", exc.reason)
             with self._lock:
+                self.refusals_unreported += len(self._replies) == self._replies.maxlen
                 self._replies.append((exc.seq if exc.seq is not None else 0, exc.reason))
             return
         self.last_valid = now
@@ -176,13 +184,17 @@ class RobotLink:
         self._t_frame = now
         items: list[tuple[tm.Item, bytes]] = []
         with self._lock:
-            replies, self._replies = self._replies, []
-        changed = self.supervisor.book.changed
-        urgent = any(self.supervisor.book.records.get(c) and self.supervisor.book.records[c].text == "stop"
-                     for c in changed)
+            replies = [self._replies.popleft() for _ in range(min(MAX_REFUSAL_ITEMS, len(self._replies)))]
+        book = self.supervisor.book
+        changed = book.changed
+        urgent = any(book.records.get(c) and book.records[c].text == "stop" for c in changed)
         if replies or urgent or force or now - self._t_status >= STATUS_PERIOD_S:
             self._t_status = now
-            for rec in self.supervisor.book.take_changed():
+            recs = book.take_changed()
+            if len(recs) > MAX_STATUS_ITEMS:  # the rest go with the next frames
+                book.changed[:0] = [r.id for r in recs[MAX_STATUS_ITEMS:]]
+                recs = recs[:MAX_STATUS_ITEMS]
+            for rec in recs:
                 items.append((tm.Item.STATUS, tm.CommandStatus(rec.id, rec.state.value, rec.reason).pack()))
             for cid, reason in replies:
                 items.append((tm.Item.REFUSAL, tm.Refusal(cid, reason).pack()))
@@ -203,12 +215,14 @@ class RobotLink:
             frame = tm.pack_frame(items)
             if not self.downlink.can_send(len(frame), now):
                 with self._lock:  # report them with the next frame
+                    back = []
                     for kind, payload in items:
                         if kind is tm.Item.STATUS:
                             self.supervisor.book.changed.append(tm.CommandStatus.unpack(payload).id)
                         else:
                             r = tm.Refusal.unpack(payload)
-                            self._replies.append((r.seq, r.reason))
+                            back.append((r.seq, r.reason))
+                    self._replies.extendleft(reversed(back))
                 return
         self.pub.put(frame)
         self.frames_sent += 1

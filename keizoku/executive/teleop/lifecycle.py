@@ -55,9 +55,10 @@ class CommandBook:
         rec = CommandRecord(cid, text, received_at=now, changed_at=now, history=[("received", now)])
         self.records[cid] = rec
         self.changed.append(cid)
-        if len(self.records) > self.keep:  # forget the oldest finished ones
+        if len(self.records) > self.keep:  # forget the oldest finished ones the operator has been told of
+            unreported = set(self.changed)
             for old in sorted(self.records)[: len(self.records) - self.keep]:
-                if self.records[old].state.final:
+                if self.records[old].state.final and old not in unreported:
                     del self.records[old]
         return rec
 
