@@ -317,6 +317,23 @@ def test_pf_with_only_gait_and_no_observation_keeps_its_gaussian():
     np.testing.assert_allclose(np.sqrt(np.diag(S)), 0.05, rtol=0.1)
 
 
+def test_antithetic_particles_keep_a_wide_prior_mean_still_under_an_uninformative_frame():
+    """A wide odometry-frame prior (20 cm, 6 deg: a long mission) and a VO frame that adds nothing
+    (at the mean, far wider): the refitted mean must not wander from frame to frame. Independent
+    draws move it by ~sigma / sqrt(N) per frame (2 cm, 0.6 deg with 100 particles)."""
+    rng = np.random.default_rng(12)
+    mean = np.array([11.0, 0.3, 1.0, 0.0, 0.0, math.radians(8.0)])
+    cov = np.diag([0.2, 0.2, 0.01, 0.005, 0.005, math.radians(6.0)]) ** 2
+    obs = Observation(vo_mean=mean.copy(), vo_cov=cov * 25.0)
+    ms = np.array([pf_update(mean, cov, obs, 100, rng)[0] for _ in range(50)])
+    assert np.max(np.abs(ms[:, 0] - mean[0])) < 0.002
+    assert np.max(np.abs(ms[:, 5] - mean[5])) < math.radians(0.06)
+    z = np.array([sample_gaussian(mean, cov, 100, rng)[:, 0].mean() for _ in range(50)]) - mean[0]
+    assert np.std(z) > 0.01  # the independent draws' mean does wander
+    p = sample_gaussian(mean, cov, 101, rng, antithetic=True)
+    assert p.shape == (202, 6)
+    np.testing.assert_allclose(p[:, :3].mean(axis=0), mean[:3], atol=1e-12)
+
 def test_feedback_step_fuses_on_a_z_drift_and_keeps_the_offset():
     """Sec. 4.3.3: no feedback while VO and PF agree; a z drift beyond 3 sigma fires it, the fused
     pose lies between, and the raw-to-fused offset moves every later VO output."""

@@ -3,7 +3,7 @@
 Between VO frames the pose Gaussian is carried forward analytically by the active motion model
 (Eqs. 4.27-4.28, Eq. 4.6 in general). On a VO frame:
 
-1. ``N`` particles are drawn from ``N(mu, Sigma)`` (Eq. 4.29);
+1. ``N`` particles are drawn from ``N(mu, Sigma)`` (Eq. 4.29), in antithetic pairs (``pf_update``);
 2. each is weighted by the feedback-corrected VO pose with its full 6-D covariance (Eq. 4.21), the
    gait generator's waist height (Eq. 4.22) and the IMU's roll and pitch (Eq. 4.23), the three
    multiplied (Eq. 4.18) and normalised (Eq. 4.17);
@@ -73,10 +73,20 @@ def cholesky_psd(S: np.ndarray) -> np.ndarray:
         return V * np.sqrt(np.clip(w, 0.0, None))
 
 
-def sample_gaussian(mean: np.ndarray, cov: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Eq. 4.29: ``n`` particles ``(n, 6)`` from ``N(mean, cov)``, angles wrapped."""
+def sample_gaussian(mean: np.ndarray, cov: np.ndarray, n: int, rng: np.random.Generator,
+                    antithetic: bool = False) -> np.ndarray:
+    """Eq. 4.29: ``n`` particles ``(n, 6)`` from ``N(mean, cov)``, angles wrapped.
+
+    ``antithetic``: ``n`` independent draws, each used with both signs: ``(2 n, 6)`` particles in
+    antithetic pairs, whose plain mean is exactly ``mean`` and whose spread has the ``n`` draws'
+    degrees of freedom (:func:`pf_update` explains why).
+    """
     L = cholesky_psd(cov)
-    return wrap_pose(np.asarray(mean, dtype=float) + rng.standard_normal((n, mean.shape[0])) @ L.T)
+    mean = np.asarray(mean, dtype=float)
+    z = rng.standard_normal((n, mean.shape[0]))
+    if antithetic:
+        z = np.concatenate([z, -z])
+    return wrap_pose(mean + z @ L.T)
 
 
 def log_likelihood(particles: np.ndarray, obs: Observation) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -148,20 +158,30 @@ def pf_update(mean: np.ndarray, cov: np.ndarray, obs: Observation, n: int, rng: 
     Args:
         mean, cov: the propagated pose Gaussian ``N(mu^xprt_t, Sigma^xprt_t)``.
         obs: the observations of this frame.
-        n: number of particles.
+        n: number of draws (``2 n`` weighted particles, below).
         rng: random generator.
         cov_floor: added to the refitted covariance (see ``COV_FLOOR``).
 
     Returns:
         The refitted (mean, cov) and an ``UpdateInfo``.
+
+    The ``n`` draws of Eq. 4.29 are weighted in antithetic pairs (``2 n`` particles; ESS and
+    unique counts are over those). With ``n`` plain draws the refitted mean moves by
+    ``sigma / sqrt(n)`` on every VO frame even when the frame says nothing new. After a long
+    mission the odometry-frame sigma is tens of centimetres and several degrees (nothing but the
+    SLAM correction outside the filter observes the absolute pose): door_carry_valve seed 0 stood
+    in front of the valve with its pose jumping by +-2.5 cm and +-0.7 deg from frame to frame, the
+    map smeared, and the grasp, placed through that pose, missed the rim by 4 cm. Pairs cancel the
+    draws' odd moments, so that noise goes; the covariance keeps the ``n`` draws' degrees of
+    freedom (pairs from ``n / 2`` draws halve them, and a step landing's 3-sigma VO test then fired).
     """
-    particles = sample_gaussian(mean, cov, n, rng)
+    particles = sample_gaussian(mean, cov, n, rng, antithetic=True)
     logw, used = log_likelihood(particles, obs)
     w = normalize_log_weights(logw)
     ess = 1.0 / float(w @ w)
     idx = systematic_resample(w, rng)  # sorted: systematic resampling is monotone
     resampled = particles[idx]
-    uniform = np.full(n, 1.0 / n)
+    uniform = np.full(len(particles), 1.0 / len(particles))
     mu = weighted_mean(resampled, uniform)
     S = weighted_covariance(resampled, uniform, mu) + cov_floor
     return mu, 0.5 * (S + S.T), UpdateInfo(ess, int(np.count_nonzero(np.diff(idx))) + 1, used)
