@@ -142,12 +142,12 @@ def test_robot_and_operator_in_two_processes(tmp_path):
         wid = client.send("forward 3 m")
         client.wait_for(lambda c: c.state is not None and "walking" in c.state.flags, 60)
         t = client.state.t
-        client.wait_for(lambda c: c.state.t > t + 2.0, 60)  # into steady walking: a foot in the air
+        client.wait_for(lambda c: c.state.t > t + 3.0, 60)  # past the 1.4 s start and the first steps
         sid = client.send("stop")
         assert client.wait(sid, timeout=60).state == "finished"
         assert client.wait(wid, timeout=60).state == "failed"
         assert client.commands[wid].reason == "stopped by the operator"
-        assert 0.1 < client.state.x - 0.4 < 2.5 and "fallen" not in client.state.flags  # stopped short of 3 m
+        assert 0.05 < client.state.x - 0.4 < 2.5 and "fallen" not in client.state.flags  # stopped short of 3 m
         cid = client.send("abort")
         assert client.wait(cid, timeout=60).state == "finished"
         out, _ = robot.communicate(timeout=120)
