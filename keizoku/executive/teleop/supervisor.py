@@ -18,6 +18,12 @@ the running task or motion is halted and ends ``failed`` ("stopped by the operat
 command itself runs until the robot is at rest. ``pause`` does the same but keeps the task to
 ``resume``; ``abort`` ends the run. A lost link pauses like ``pause`` and waits.
 
+What a tick starts (the next task at full autonomy; in a lockstep run, what the operator's
+answer starts while the world is held: :attr:`Supervisor.wait_for_operator`) is ticked in the
+same tick, as a mission's Sequence ticks its next child: a lockstep run answered with the
+mission's own task order runs as the autonomous one (door_valve seed 0, two processes: the same
+summary as ``keizoku run door_valve --seed 0``, figure for figure).
+
 Autonomy (FlexBE-style): the operator sets ``autonomy low|high|full``; each decision point
 declares the level it needs (:data:`NEEDS`): a task transition needs ``full``, a footstep plan or
 a stance ``high``. Below it the robot *proposes* (the proposal goes to the operator's console)
@@ -557,12 +563,14 @@ class CommandedTasks(py_trees.composites.Composite):
         sup.now = sup.context.skill_context.now
         sup.process()
         ticked: set[int] = set()
+        keep: list[py_trees.behaviour.Behaviour] = []  # held, so no id() is reused within this tick
         new = Status.RUNNING
         for _ in range(8):  # a few rounds at most
             for child in list(self.children):
                 if id(child) in ticked:
                     continue
                 ticked.add(id(child))
+                keep.append(child)
                 if sup.paused and (sup.head is None or child is not sup.head.node):
                     continue
                 yield from child.tick()
