@@ -331,6 +331,9 @@ _AXIS_TO_Z = {  # rotation taking a cylinder's local z to its link axis (columns
     "y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),
     "z": np.eye(3),
 }
+_EYE3, _EYE4 = np.eye(3), np.eye(4)
+_EYE3.setflags(write=False)
+_EYE4.setflags(write=False)
 _UNIT = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
 
 
@@ -440,8 +443,8 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     if c == 0:
         return inside, carried
     pt = np.ascontiguousarray(p.T)  # (3, c)
-    L = np.take(b.glo, sc, axis=2)  # (3, G, c): each candidate's own scan's group bounds
-    H = np.take(b.ghi, sc, axis=2)
+    L = b.glo.take(sc, axis=2)  # (3, G, c): each candidate's own scan's group bounds
+    H = b.ghi.take(sc, axis=2)
     pg, pc = np.nonzero(_in_boxes(pt, L, H))
     if pc.size == 0:
         return inside, carried
@@ -454,13 +457,13 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     S, k = shapes.half.shape[:2]
     f = sc[pc] * k + pk  # the pair's shape, flat (scan-major) index
     # Axis-major gathers along one axis: rows of the pairs, not (pairs, 3) fancy-index blocks.
-    ok = _in_boxes(np.take(pt, pc, axis=1), np.take(b.lo, f, axis=1), np.take(b.hi, f, axis=1))
+    ok = _in_boxes(pt.take(pc, axis=1), b.lo.take(f, axis=1), b.hi.take(f, axis=1))
     pc, pk, f = pc[ok], pk[ok], f[ok]
     if pc.size == 0:
         return inside, carried
-    d = p[pc] - np.take(shapes.centres.reshape(S * k, 3), f, axis=0)
-    local = np.einsum("pj,pji->pi", d, np.take(shapes.rotations.reshape(S * k, 3, 3), f, axis=0))  # R^T d
-    h = np.take(shapes.half.reshape(S * k, 3), f, axis=0)
+    d = p[pc] - shapes.centres.reshape(S * k, 3).take(f, axis=0)
+    local = np.einsum("pj,pji->pi", d, shapes.rotations.reshape(S * k, 3, 3).take(f, axis=0))  # R^T d
+    h = shapes.half.reshape(S * k, 3).take(f, axis=0)
     a = np.abs(local)
     hit = (a[:, 0] <= h[:, 0]) & (a[:, 1] <= h[:, 1]) & (a[:, 2] <= h[:, 2])
     hit &= ~shapes.cylinder[pk] | (local[:, 0] ** 2 + local[:, 1] ** 2 <= h[:, 0] ** 2)
@@ -604,6 +607,10 @@ class RobotKinematics:
         self._shape_T = np.stack([r[0] for r in rows])
         self._shape_half = np.stack([r[1] for r in rows])
         self._shape_cyl = np.array([r[2] for r in rows], dtype=bool)
+        # Cylinder and carried flags of shapes_from's shapes (the links, then the carried slot): constant.
+        self._shape_flags = (np.append(self._shape_cyl, False), np.append(np.zeros(len(rows), bool), True))
+        for a in self._shape_flags:
+            a.setflags(write=False)
         self._frames: dict[str, tuple[int, int, np.ndarray]] = {}
 
     def _frame(self, name: str) -> tuple[int, int, np.ndarray]:
@@ -638,19 +645,20 @@ class RobotKinematics:
         # the root), so each level is one product into a slice; reordered by joint id at the end.
         q = q_batch[:, self._lv_col]  # (S, J-2)
         s, c = np.sin(q), 1.0 - np.cos(q)
-        local = np.broadcast_to(self._lv_P, (S, J - 2, 4, 4)).copy()
+        local = np.empty((S, J - 2, 4, 4))
+        local[:] = self._lv_P
         # Rodrigues about the joint's unit axis, premultiplied by the joint placement's rotation,
         # computed entry-major ((9, S, J-2): loops along the joints, not 3-element rows).
         rot = s * self._lv_A9[:, None] + c * self._lv_B9[:, None]
         rot += self._lv_P9[:, None]  # placement + Rodrigues terms, added entry-major before one copy out
         local[:, :, :3, :3] = rot.transpose(1, 2, 0).reshape(S, J - 2, 3, 3)
         T = np.empty((S, J, 4, 4))
-        T[:, :2] = np.eye(4)
+        T[:, :2] = _EYE4
         if T_base is not None:
             T[:, :2] = np.asarray(T_base, dtype=float)[:, None]
         for a, b, parents in self._lv_slices:  # children after parents; the root is base_link (or T_base)
-            if isinstance(parents, int):  # one parent shared by the level: a broadcast view
-                top = np.broadcast_to(T[:, parents:parents + 1], (S, b - a, 4, 4))
+            if isinstance(parents, int):  # one parent shared by the level: matmul broadcasts it
+                top = T[:, parents:parents + 1]
             else:  # a slice (consecutive parents: a view) or the rows to gather
                 top = T[:, parents]
             np.matmul(top, local[:, a - 2:b - 2], out=T[:, a:b])
@@ -681,14 +689,13 @@ class RobotKinematics:
         half = np.empty((S, L + 1, 3))
         centres[:, :L], rot[:, :L] = T[..., 3], T[..., :3]
         half[:, :L] = self._shape_half + margin
-        centres[:, L], rot[:, L], half[:, L] = 0.0, np.eye(3), -1.0  # the empty carried slot
+        centres[:, L], rot[:, L], half[:, L] = 0.0, _EYE3, -1.0  # the empty carried slot
         for i, obj in enumerate(carried or ()):
             if obj is None:
                 continue
             Tc = self.frames_from(joint_T[i:i + 1], obj.frame)[0] @ np.asarray(obj.T_frame_object, float)
             centres[i, L], rot[i, L], half[i, L] = Tc[:3, 3], Tc[:3, :3], np.asarray(obj.size) / 2 + margin
-        return BodyShapes(centres, rot, half, np.append(self._shape_cyl, False),
-                          np.append(np.zeros(L, bool), True))
+        return BodyShapes(centres, rot, half, self._shape_flags[0], self._shape_flags[1])
 
 
 def _parent_rows(parents: np.ndarray) -> int | slice | np.ndarray:
@@ -803,18 +810,18 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
         with np.errstate(invalid="ignore"):
             near = r <= reach[:, None]
         near &= ok
-        near = np.flatnonzero(near)
+        near = near.reshape(-1).nonzero()[0]
         ulo, uhi = blo.T.astype(np.float32), bhi.T.astype(np.float32)  # (3, S)
         sn = near // n
         pn = np.empty((3, near.size), np.float32)
         for i, a in enumerate((X, Y, Z)):
-            np.take(a, near, out=pn[i], mode="clip")  # valid indices; "clip" writes out unbuffered
-        inb = _in_boxes(pn, np.take(ulo, sn, axis=1), np.take(uhi, sn, axis=1))  # each return vs its scan's box
-        sel = np.flatnonzero(inb)
-        cand = np.take(near, sel)
+            a.take(near, out=pn[i], mode="clip")  # valid indices; "clip" writes out unbuffered
+        inb = _in_boxes(pn, ulo.take(sn, axis=1), uhi.take(sn, axis=1))  # each return vs its scan's box
+        sel = inb.nonzero()[0]
+        cand = near.take(sel)
         if cand.size:
             sc = cand // n
-            p = np.take(pn, sel, axis=1).T.astype(float)
+            p = pn.take(sel, axis=1).T.astype(float)
             if along_beam > 0:
                 d = np.einsum("ci,cij->cj", cs[cand % n], M[sc])  # unit beam directions
                 probe = p + d * along_beam
@@ -992,8 +999,8 @@ class VoxelIndex:
         pos = self._hash(self.keys[: self.size])
         tab, mask = self.table, self.mask
         while slots.size:  # unique keys: each takes the first free cell it reaches
-            free = np.take(tab, pos) < 0
-            fi = np.flatnonzero(free)
+            free = tab.take(pos) < 0
+            fi = free.nonzero()[0]
             tab[pos[fi]] = slots[fi]
             won = np.zeros(slots.size, bool)
             won[fi] = tab[pos[fi]] == slots[fi]
@@ -1025,16 +1032,16 @@ class VoxelIndex:
         pos = self._hash(keys)
         # First round on the whole batch in as few passes as possible: most keys are usually in
         # the table at their home cell (re-observed voxels).
-        slots = np.take(tab, pos).astype(np.int64)
+        slots = tab.take(pos).astype(np.int64)
         # An empty cell (-1) reads the last key: a valid index, and masked out below.
-        hit = np.take(self.keys, slots) == keys
+        hit = self.keys.take(slots) == keys
         empty = slots < 0
-        miss = np.flatnonzero(~(hit | empty))
+        miss = (~(hit | empty)).nonzero()[0]
         # Keys whose home cell is empty are absent after one probe; the others probe on from the
         # next cell. Reported in probe-count order, the home-empty ones first, as rounds would.
         ai, ap = self._to_key_or_empty(keys, (pos[miss] + 1) & mask, slots, miss)
-        if empty.any():
-            home = np.flatnonzero(empty)
+        home = empty.nonzero()[0]
+        if home.size:
             ai, ap = np.concatenate([home, ai]), np.concatenate([pos[home], ap])
         new_parts: list[np.ndarray] = []
         nxt = self.size
@@ -1042,7 +1049,7 @@ class VoxelIndex:
             ak = keys[ai]
             rank = np.arange(ai.size, dtype=np.int32)
             tab[ap] = -2 - rank  # provisional claims: the last write per cell wins
-            win = -2 - np.take(tab, ap)
+            win = -2 - tab.take(ap)
             same = ak == ak[win]  # copies of the winner's key share its cell
             rep = same & (win == rank)
             nnew = int(np.count_nonzero(rep))
@@ -1053,8 +1060,8 @@ class VoxelIndex:
             new_parts.append(nk)
             nxt += nnew
             self.size = nxt
-            sw = np.flatnonzero(same)
-            slots[ai[sw]] = np.take(tab, ap[sw])
+            sw = same.nonzero()[0]
+            slots[ai[sw]] = tab.take(ap[sw])
             lost = ~same
             if not lost.any():
                 break
@@ -1072,19 +1079,19 @@ class VoxelIndex:
         pk = keys[idx]
         out_i, out_p = [], []
         while idx.size > _SCALAR_PROBES:
-            s = np.take(tab, pos)
+            s = tab.take(pos)
             emp = s < 0
-            hit = np.take(self.keys, s) == pk  # an empty cell reads the last key: masked below
+            hit = self.keys.take(s) == pk  # an empty cell reads the last key: masked below
             hit &= ~emp
-            if hit.any():
-                h = np.flatnonzero(hit)
-                slots[np.take(idx, h)] = np.take(s, h)
-            if emp.any():
-                e = np.flatnonzero(emp)
-                out_i.append(np.take(idx, e))
-                out_p.append(np.take(pos, e))
-            go = np.flatnonzero(~(hit | emp))  # indices, not boolean masks: ~2x faster gathers
-            idx, pk, pos = np.take(idx, go), np.take(pk, go), np.take(pos, go)
+            h = hit.nonzero()[0]
+            if h.size:
+                slots[idx.take(h)] = s.take(h)
+            e = emp.nonzero()[0]
+            if e.size:
+                out_i.append(idx.take(e))
+                out_p.append(pos.take(e))
+            go = (~(hit | emp)).nonzero()[0]  # indices, not boolean masks: ~2x faster gathers
+            idx, pk, pos = idx.take(go), pk.take(go), pos.take(go)
             pos += 1
             pos &= mask
         if idx.size:
@@ -1355,7 +1362,7 @@ class VoxelMap:
         uniq, grp = group_ids(slots, self._scratch)
         grp = grp.astype(np.intp)  # once: bincount takes intp, and runs four times
         k = uniq.size
-        off, n_old = _unpack_state(np.take(self._state, uniq))
+        off, n_old = _unpack_state(self._state.take(uniq))
         cnt = np.bincount(grp, minlength=k)
         mean = np.zeros((3, k))
         for i in range(3):  # the sums bincount(grp, scaled[i]) makes, in the same order, in ~half the time
@@ -1767,17 +1774,17 @@ class HeightGrid:
         row += col
         cell, z = row, points[:, 2]
         if not ok.all():
-            sel = np.flatnonzero(ok)  # one index for both: cheaper than two boolean-mask gathers
+            sel = ok.nonzero()[0]  # one index for both: cheaper than two boolean-mask gathers
             if sel.size == 0:
                 return
-            cell, z = np.take(cell, sel), np.take(z, sel)
+            cell, z = cell.take(sel), z.take(sel)
         uniq, g = group_ids(cell, self._scratch)
         g = g.astype(np.intp)  # once: the bincounts and gathers below take intp
         k = uniq.size
         gmax = np.full(k, -np.inf)
         np.maximum.at(gmax, g, z)
-        top = np.flatnonzero(z >= gmax[g] - self.band)
-        gt, zt = np.take(g, top), np.take(z, top)
+        top = (z >= gmax[g] - self.band).nonzero()[0]
+        gt, zt = g.take(top), z.take(top)
         nb = np.bincount(gt, minlength=k).astype(float)
         # Weighted sums with add.at: bincount's sums, element by element in the same order, faster.
         sz, szz = np.zeros(k), np.zeros(k)
@@ -1789,12 +1796,12 @@ class HeightGrid:
             self._unshare()
         flat_mean, flat_m2, flat_n = self.mean.reshape(-1), self.m2.reshape(-1), self.samples.reshape(-1)
         flat_count = self.count.reshape(-1)
-        count = np.take(flat_count, uniq)
+        count = flat_count.take(uniq)
         count += np.bincount(g, minlength=k).astype(np.int32)
         flat_count[uniq] = count
-        na = np.take(flat_n, uniq).astype(float)
-        ma = np.take(flat_mean, uniq).astype(float)
-        m2a = np.take(flat_m2, uniq).astype(float)
+        na = flat_n.take(uniq).astype(float)
+        ma = flat_mean.take(uniq).astype(float)
+        m2a = flat_m2.take(uniq).astype(float)
         with np.errstate(invalid="ignore"):
             replace = (na == 0) | (mb > ma + self.band)
             keep = mb < ma - self.band
