@@ -199,6 +199,21 @@ def test_a_missed_grasp_is_detected_retried_and_reported():
 
 
 @pytest.mark.slow
+def test_the_retry_reaches_from_a_detection_made_after_the_arm_cleared_the_wheel():
+    # The recogniser is 10 cm off while the arm is up (a view the arm spoils) and right once the
+    # palm is back at rest: the retry must not re-read the estimate that just missed, but wait,
+    # palm at rest, for a newer detection, and grasp from that.
+    runner, node, stand_in = valve_runner(1, offset=(0.0, 0.0, 0.10))
+    assert runner.run_until(lambda r: bool(getattr(node, "misses", None)), timeout=60.0)
+    assert runner.run_until(lambda r: node.stage == "refresh", timeout=10.0), node.stage
+    stand_in.offset = np.zeros(3)
+    assert runner.run_until(lambda r: len(node.grasps) >= 2, timeout=30.0), node.stage
+    assert node.grasps[1]["ok"], (node.misses, node.grasps)
+    assert len(node.misses) == 1
+    assert not runner.backend.fell()
+
+
+@pytest.mark.slow
 def test_an_operator_stop_mid_stroke_lets_go_of_the_rim_and_stands():
     runner, node, _ = valve_runner(2)
     assert runner.run_until(lambda r: getattr(node, "stage", None) == "turn" and r.now - node._t > 1.0, timeout=60.0)

@@ -27,16 +27,18 @@ What the skill knows and where from
   palm's arc sets the axis's position in the wheel plane (``manipulation.fit_circle``). The first
   stroke starts with a 30 deg probe so the rest of it already turns about the fitted axis (an arc
   about a centre 2 cm off drags the rim sideways through the impedance hard enough to slide the
-  feet). The target is re-read before every regrasp with these corrections kept, so a
-  recognition made relative to the robot follows it if its feet did slide.
+  feet). Regrasps between strokes keep that model (the feet have not moved); only a retry after
+  a miss or a lost rim re-reads the recognition, with these corrections kept when it is the same
+  wheel.
 
 Sequence: check the stance (a small corrective walk if it is off), crouch (the low wheels of the
 scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range), reach the pre-grasp
 stand-off and approach along the wheel axis (``manipulation.ReachGrasp``: close, tug test),
 turn, release, retract, return, regrasp ... until ``turns`` full turns are measured; then release,
 retract, bring the palm back to where it rested (a straight line, not a joint-space swing past the
-rim), stand up. A missed grasp is retried once from a fresh recognition (the target re-read),
-then the skill fails with the reason.
+rim), stand up. A missed grasp is retried once from a fresh recognition: the palm goes back to
+rest, out of the laser's view of the wheel, and the skill waits (up to ``FRESH_TIMEOUT_S``) for a
+detection made after that before it reaches again; then it fails with the reason.
 
 A stroke never pushes on regardless: the rim's force goes through the arm into the whole body,
 and the balance control's desired ZMP does not know it. A stroke is cut short (the rim let go,
@@ -161,6 +163,10 @@ FINAL_STANDOFF = 0.15  # m: last retract before the arm goes back to rest
 # from a reach across the wheel went through the rim (a 1300 N blow and a fall, valve scene
 # seed 1 with a recognition 10 cm high, after the missed grasps).
 UNREACH_S = 1.2
+# After a missed grasp the retry waits this long at most, palm at rest, for a detection of the
+# wheel made after the arm left it (door_carry_valve seed 0: while the arm was up the recogniser
+# published nothing new for 12 s, and the retry re-read the estimate that had just missed).
+FRESH_TIMEOUT_S = 6.0
 
 
 @dataclass(frozen=True)
@@ -287,6 +293,8 @@ class TurnValveBehaviour(SkillBehaviour):
         self.cuts_in_row = 0
         self._T_rest_palm: np.ndarray | None = None  # base frame, before the reach
         self._then = "stand"
+        self._t_clear = 0.0  # when the palm was back at rest after a missed grasp
+        self._relocate = False  # the next regrasp re-reads the recognition (the rim was lost)
 
     # --- helpers ---------------------------------------------------------------------------------
     @property
@@ -461,11 +469,38 @@ class TurnValveBehaviour(SkillBehaviour):
     def _stage_recover(self) -> Status:
         if not self.controller.hand_done(self.side):
             return Status.RUNNING
+        self.controller.release(self.side)
+        self._palm_to_rest()  # out of the laser's view of the wheel
+        self._enter("clear")
+        return Status.RUNNING
+
+    def _stage_clear(self) -> Status:
+        if not self.controller.hand_done(self.side):
+            return Status.RUNNING
+        self._t_clear = self.now
+        self._enter("refresh")
+        return Status.RUNNING
+
+    def _stage_refresh(self) -> Status:
+        seen = self._target_seen()
+        fresh = seen is not None and seen > self._t_clear
+        if not fresh and self._since() < FRESH_TIMEOUT_S:
+            return Status.RUNNING
+        if not fresh:
+            self.log.info("%s: no new detection of the valve %.0f s after the arm cleared it; retrying from "
+                          "the last one", self.name, FRESH_TIMEOUT_S)
         why = self._locate()  # a fresh recognition: the target as the recogniser has it now
         if why:
             return self._abandon(why)
         self._new_grasp(fresh_reach=True)
         return Status.RUNNING
+
+    def _target_seen(self) -> float | None:
+        """When the valve target's newest detection's data was taken, if there is a target."""
+        entry = self.context.snapshot().get("targets")
+        target = (entry.value or {}).get(self.params["target"]) if entry is not None else None
+        seen = getattr(target, "last_seen", None)
+        return float(seen) if seen is not None else None
 
     def _begin_stroke(self, T_start: np.ndarray | None = None) -> Status:
         remaining = self.goal + TURN_MARGIN - self.turned
@@ -636,6 +671,7 @@ class TurnValveBehaviour(SkillBehaviour):
         if self.retries >= 1:
             return self._abandon(why)
         self.retries += 1
+        self._relocate = True
         self._enter("release")
         return Status.RUNNING
 
@@ -655,11 +691,16 @@ class TurnValveBehaviour(SkillBehaviour):
             self.controller.move_hand(self.side, standoff(self._T_end, FINAL_STANDOFF), RETRACT_S)
             self._enter("finish")
             return Status.RUNNING
-        # Re-read the target before the regrasp, the hand's corrections kept: a recognition made
-        # relative to the robot follows it if its feet slid under the hand's push.
-        why = self._locate()
-        if why:
-            return self._abandon(why)
+        # A regrasp after a stroke keeps the wheel where the hand found it: the feet have not moved,
+        # so neither has the wheel in the gait frame, and the hand's depth and arc corrections are
+        # better than a recognition re-read through the pose estimate (door_carry_valve seed 0:
+        # re-read mid-turn, the wheel moved 7 cm sideways in the gait frame and the regrasp closed
+        # on nothing). After the rim was lost, the retry reads a fresh recognition.
+        if self._relocate:
+            self._relocate = False
+            why = self._locate()
+            if why:
+                return self._abandon(why)
         # Return along the arc at the stand-off to the next stroke's grip mark.
         nxt = self._start_alpha()
         delta = nxt - (self._alpha + self._stroke_cmd)
@@ -741,7 +782,7 @@ class TurnValveBehaviour(SkillBehaviour):
         if c.walking:
             c.stop()
             return
-        if self.stage in ("idle", "walk", "crouch", "stand", "failing"):
+        if self.stage in ("idle", "walk", "crouch", "refresh", "stand", "failing"):
             self._halting = "rest"
             return
         c.release(self.side)
