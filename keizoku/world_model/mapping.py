@@ -445,13 +445,13 @@ def _inside_pairs(p: np.ndarray, sc: np.ndarray, shapes: BodyShapes, b: _ShapeBo
     pt = np.ascontiguousarray(p.T)  # (3, c)
     L = b.glo.take(sc, axis=2)  # (3, G, c): each candidate's own scan's group bounds
     H = b.ghi.take(sc, axis=2)
-    pg, pc = np.nonzero(_in_boxes(pt, L, H))
+    pg, pc = _in_boxes(pt, L, H).nonzero()
     if pc.size == 0:
         return inside, carried
     # Each (point, group) pair becomes (point, shape) pairs for the group's members.
     size = b.size[pg]
-    rep = np.repeat(np.arange(pc.size), size)
-    first = np.cumsum(size) - size
+    rep = np.arange(pc.size).repeat(size)
+    first = size.cumsum() - size
     pk = b.start[pg][rep] + (np.arange(rep.size) - first[rep])
     pc = pc[rep]
     S, k = shapes.half.shape[:2]
@@ -764,8 +764,8 @@ def place_scans(ranges: np.ndarray, angles: np.ndarray, spins: np.ndarray, range
         n_nan = int(np.count_nonzero(np.isnan(bad)))
         n_low = int(np.count_nonzero(bad < rmin))
         n_high = int(np.count_nonzero(bad > rmax))
-        n_ninf = int(np.count_nonzero(np.isneginf(bad)))
-        n_pinf = int(np.count_nonzero(np.isposinf(bad)))
+        n_ninf = int(np.count_nonzero(bad == -np.inf))
+        n_pinf = int(np.count_nonzero(bad == np.inf))
     dropped = {"no_return": n_nan, "inf": n_ninf + n_pinf, "below_min": n_low - n_ninf,
                "above_max": n_high - n_pinf, "self": 0, "carried_object": 0, "above_map": 0}
     cs = _beam_trig(np.asarray(angles, dtype=float))
