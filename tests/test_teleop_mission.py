@@ -5,7 +5,7 @@ and the valve are recognised on the lidar's cloud); lockstep holds the simulator
 waits on the operator, so the run is the same however long the operator (or the machine) takes.
 The operator script answers the robot's proposals with task commands: ``open door``, then
 ``turn valve``; success is read from both ends (the operator's command states, the robot's
-summary JSON). One run: about 2.7 CPU-minutes here (it simulates about 145 s of the mission).
+summary JSON). One run: about 2.7 CPU-minutes here (it simulates about 150 s of the mission).
 """
 
 from __future__ import annotations
@@ -22,10 +22,12 @@ import pytest
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("teleop")]
 
-# Two-process runs here (lockstep: each the same as `keizoku run door_valve --seed N`, bit for bit
-# for seed 0): seed 0 SUCCESS in 135.3 s (1.04 turns in 6 strokes, the first three cut to ~28 deg;
-# localization 19.6 cm off at the end), seed 1 SUCCESS in 144.5 s (1.02 turns in 4 clean strokes;
-# 1.6 cm off). Seed 1 has the margin.
+# Two-process runs here (lockstep: at 5d6e693 seed 0 gave the summary of `keizoku run door_valve
+# --seed 0` figure for figure): at 0de637d seed 0 SUCCESS in 135.3 s (1.04 turns in 6 strokes, the
+# first three cut to ~28 deg; localization 19.6 cm off at the end), seed 1 SUCCESS in 144.5 s (1.02
+# turns in 4 strokes; 1.6 cm off); at 32c1ccc (newer turn_valve and localization) seed 0 146.6 s
+# (1.03 turns, 4 strokes; 13.4 cm), seed 1 154.3 s (1.02 turns, 4 strokes; 3.7 cm). Seed 1 has
+# the margin (the better localization in both).
 SEED = 1
 TASK_TIMEOUT_S = 1200.0  # wall: one task is 1-2 min on a quiet machine, the CI machine is shared
 
