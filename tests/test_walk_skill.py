@@ -86,3 +86,40 @@ def test_walks_up_onto_the_step_planned_on_its_own_lidar_map():
     mid = (soles[0][:2] + soles[1][:2]) / 2
     assert math.hypot(*(mid - np.array(goal[:2]))) < 0.15, (mid, goal)
     assert gt.base_position[2] > h + 0.6
+
+
+def test_a_moved_goal_without_a_plan_walks_on_to_the_previous_one():
+    """Recognise-while-moving moves the goal every step; a moved goal with no plan (here: a stance
+    across the step's edge, sideways, so no back-off helps) must not stop the walk. It walks on
+    with the plan it has and takes the goal again when it can be planned."""
+    backend = SimBackend("step", seed=1, lidar=True, camera=False)
+    prm = dict(backend.scene.params)  # the test's goals; the skill never reads the scene
+    good = (0.45, 0.0, 0.0)
+    bad = (prm["step_x"], prm["step_y"], math.pi / 2)
+    clock = {"t_walk": None}
+    seen: list[str | None] = []
+    nodes = {}
+
+    def goal():
+        runner_now = runner.now
+        if clock["t_walk"] is None:
+            clock["t_walk"] = runner_now
+        walk = nodes.get("walk")
+        if walk is not None:
+            seen.append(getattr(walk, "_unplanned", None))
+        return bad if 0.8 <= runner_now - clock["t_walk"] < 2.4 else good
+
+    def build(ctx):
+        nodes["walk"] = ctx.skills["walk"].make_behaviour(name="to_goal", context=ctx.skill_context, goal=goal)
+        stand = ctx.skills["stand"].make_behaviour(name="map_a_while", context=ctx.skill_context, duration=STAND_S)
+        return py_trees.composites.Sequence(name="moving_goal", memory=True, children=[stand, nodes["walk"]])
+
+    runner = Runner(Mission.from_function(build, name="moving_goal"), backend=backend, max_seconds=30.0)
+    runner.add_estimator(LocalizationNode(config=LocalizationConfig(use_vo=False, seed=1)))
+    runner.add_estimator(MapBuilder())
+    summary = runner.run()
+    assert summary.success, summary.failure_reason
+    assert any(s is not None for s in seen), "the bad goal was never tried"  # it was planned, and failed
+    assert not backend.fell()
+    gt = backend.ground_truth()  # scoring only
+    assert math.hypot(gt.base_position[0] - good[0], gt.base_position[1] - good[1]) < 0.15

@@ -184,6 +184,7 @@ class WalkBehaviour(SkillBehaviour):
         self._partial_plans = 0
         self._plan_landed = 0  # landed_count when the plan walked now was adopted
         self._backoff = 0.0  # how far behind the goal (along its facing) the plan in use ends
+        self._unplanned: str | None = None  # why the moved goal has no plan yet (walking the old one)
 
     # --- frames ----------------------------------------------------------------------------------
     def goal_map(self) -> tuple[float, float, float] | None:
@@ -352,8 +353,19 @@ class WalkBehaviour(SkillBehaviour):
                 self._plan_landed = self.controller.landed_count  # try again a few steps on
                 self.feedback_message = f"receding horizon: keeping the partial plan ({plan.reason})"
                 return Status.RUNNING
-            self.controller.stop()
-            return self.fail(f"goal moved: {plan.reason}")
+            # No plan to the moved goal from here: walk on with the plan to the previous one (it was
+            # planned on the map then and is still walkable) and try the new goal again at the next
+            # step, or from standing at the end. Failing at once stopped 2 of 10 door_carry_valve
+            # trials mid-approach on a stance beside furniture the next recognition moved (seeds 1, 9).
+            if plan.reason != self._unplanned:
+                self.log.info("%s: goal moved, no plan to it yet (%s): walking on toward the previous goal",
+                              self.name, plan.reason)
+            self._unplanned = plan.reason
+            self.feedback_message = f"goal moved, no plan to it yet: {plan.reason}"
+            if self.params["correct"]:
+                self._correct(snap)  # the walked plan still gets its localization correction
+            return Status.RUNNING
+        self._unplanned = None
         steps = plan.footsteps or [beside(landing, FEET_SPACING)]
         applied = self.controller.replace_footsteps(steps)  # False: applied at the next single support
         self.footsteps = [landing] + steps
