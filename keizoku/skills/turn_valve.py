@@ -27,9 +27,8 @@ What the skill knows and where from
   palm's arc sets the axis's position in the wheel plane (``manipulation.fit_circle``). The first
   stroke starts with a 30 deg probe so the rest of it already turns about the fitted axis (an arc
   about a centre 2 cm off drags the rim sideways through the impedance hard enough to slide the
-  feet). Regrasps between strokes keep that model (the feet have not moved); only a retry after
-  a miss or a lost rim re-reads the recognition, with these corrections kept when it is the same
-  wheel.
+  feet). Regrasps between strokes keep that model; only a retry after a miss or a lost rim
+  re-reads the recognition, with these corrections kept when it is the same wheel.
 
 Sequence: check the stance (a small corrective walk if it is off), crouch (the low wheels of the
 scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range), reach the pre-grasp
@@ -691,11 +690,13 @@ class TurnValveBehaviour(SkillBehaviour):
             self.controller.move_hand(self.side, standoff(self._T_end, FINAL_STANDOFF), RETRACT_S)
             self._enter("finish")
             return Status.RUNNING
-        # A regrasp after a stroke keeps the wheel where the hand found it: the feet have not moved,
-        # so neither has the wheel in the gait frame, and the hand's depth and arc corrections are
-        # better than a recognition re-read through the pose estimate (door_carry_valve seed 0:
-        # re-read mid-turn, the wheel moved 7 cm sideways in the gait frame and the regrasp closed
-        # on nothing). After the rim was lost, the retry reads a fresh recognition.
+        # A regrasp after a stroke keeps the wheel where the hand found it: the hand's depth and arc
+        # corrections are better than a recognition re-read through the pose estimate
+        # (door_carry_valve seed 0: re-read mid-turn, the wheel moved 7 cm sideways in the gait
+        # frame and the regrasp closed on nothing). Not followed: a body that turns on its soles
+        # under hard strokes (the same run: 2 deg in two cut strokes, then a grasp 3.4 cm off).
+        # Following it through the filter's own motion or the held palm's end point was tried and
+        # was worse (3-4 cm). After the rim was lost, the retry reads a fresh recognition.
         if self._relocate:
             self._relocate = False
             why = self._locate()
