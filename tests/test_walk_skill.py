@@ -49,22 +49,28 @@ def test_eq_6_1_spreads_the_error_over_the_remaining_steps_and_repairs_laterally
     assert [c[0] for c in carried] == pytest.approx([0.03, 0.06, 0.09, 0.12])
 
 
+def _map_then_walk(backend: SimBackend, goal, name: str, max_seconds: float):
+    """A runner that stands ``STAND_S`` mapping with its lidar (localization without VO), then
+    walks to ``goal``; returns (runner, the walk node)."""
+    nodes = {}
+
+    def build(ctx):
+        nodes["walk"] = ctx.skills["walk"].make_behaviour(name="walk", context=ctx.skill_context, goal=goal)
+        stand = ctx.skills["stand"].make_behaviour(name="map_a_while", context=ctx.skill_context, duration=STAND_S)
+        return py_trees.composites.Sequence(name=name, memory=True, children=[stand, nodes["walk"]])
+
+    runner = Runner(Mission.from_function(build, name=name), backend=backend, max_seconds=max_seconds)
+    runner.add_estimator(LocalizationNode(config=LocalizationConfig(use_vo=False, seed=1)))
+    runner.add_estimator(MapBuilder())
+    return runner, nodes["walk"]
+
+
 def test_walks_up_onto_the_step_planned_on_its_own_lidar_map():
     backend = SimBackend("step", seed=1, lidar=True, camera=False)
     prm = dict(backend.scene.params)  # the operator's goal; the skill never reads the scene
     goal = (prm["step_x"] + prm["step_depth"] / 2 - 0.05, prm["step_y"], 0.0)
-    nodes = {}
-
-    def build(ctx):
-        nodes["walk"] = ctx.skills["walk"].make_behaviour(name="onto_step", context=ctx.skill_context, goal=goal)
-        stand = ctx.skills["stand"].make_behaviour(name="map_a_while", context=ctx.skill_context, duration=STAND_S)
-        return py_trees.composites.Sequence(name="step_up", memory=True, children=[stand, nodes["walk"]])
-
-    runner = Runner(Mission.from_function(build, name="step_up"), backend=backend, max_seconds=40.0)
-    runner.add_estimator(LocalizationNode(config=LocalizationConfig(use_vo=False, seed=1)))
-    runner.add_estimator(MapBuilder())
+    runner, walk = _map_then_walk(backend, goal, "step_up", 40.0)
     summary = runner.run()
-    walk = nodes["walk"]
     plan = walk.last_plan
     assert summary.success, summary.failure_reason
     assert plan is not None and plan.ok and runner.world.value("map") is not None
@@ -98,25 +104,15 @@ def test_a_moved_goal_without_a_plan_walks_on_to_the_previous_one():
     bad = (prm["step_x"], prm["step_y"], math.pi / 2)
     clock = {"t_walk": None}
     seen: list[str | None] = []
-    nodes = {}
 
     def goal():
         runner_now = runner.now
         if clock["t_walk"] is None:
             clock["t_walk"] = runner_now
-        walk = nodes.get("walk")
-        if walk is not None:
-            seen.append(getattr(walk, "_unplanned", None))
+        seen.append(getattr(walk, "_unplanned", None))
         return bad if 0.8 <= runner_now - clock["t_walk"] < 2.4 else good
 
-    def build(ctx):
-        nodes["walk"] = ctx.skills["walk"].make_behaviour(name="to_goal", context=ctx.skill_context, goal=goal)
-        stand = ctx.skills["stand"].make_behaviour(name="map_a_while", context=ctx.skill_context, duration=STAND_S)
-        return py_trees.composites.Sequence(name="moving_goal", memory=True, children=[stand, nodes["walk"]])
-
-    runner = Runner(Mission.from_function(build, name="moving_goal"), backend=backend, max_seconds=30.0)
-    runner.add_estimator(LocalizationNode(config=LocalizationConfig(use_vo=False, seed=1)))
-    runner.add_estimator(MapBuilder())
+    runner, walk = _map_then_walk(backend, goal, "moving_goal", 30.0)
     summary = runner.run()
     assert summary.success, summary.failure_reason
     assert any(s is not None for s in seen), "the bad goal was never tried"  # it was planned, and failed

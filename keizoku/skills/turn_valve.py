@@ -320,12 +320,10 @@ class TurnValveBehaviour(SkillBehaviour):
     def _locate(self) -> str | None:
         """Read the valve target (a fresh recognition) into the gait frame; the reason if it cannot."""
         snap = self.context.snapshot()
-        entry = snap.get("targets")
-        targets = entry.value if entry is not None else None
         tid = self.params["target"]
-        if not targets or tid not in targets:
+        target = self._target(snap)
+        if target is None:
             return f"no {tid!r} target in the world model (recognise the valve first)"
-        target = targets[tid]
         pose = getattr(target, "pose", target)
         try:
             T_map = pose6_to_matrix(np.asarray(pose, dtype=float))
@@ -494,11 +492,15 @@ class TurnValveBehaviour(SkillBehaviour):
         self._new_grasp(fresh_reach=True)
         return Status.RUNNING
 
+    def _target(self, snap) -> Any:
+        """The valve's entry in world ``targets`` (None: not recognised)."""
+        entry = snap.get("targets")
+        targets = entry.value if entry is not None else None
+        return targets.get(self.params["target"]) if targets else None
+
     def _target_seen(self) -> float | None:
         """When the valve target's newest detection's data was taken, if there is a target."""
-        entry = self.context.snapshot().get("targets")
-        target = (entry.value or {}).get(self.params["target"]) if entry is not None else None
-        seen = getattr(target, "last_seen", None)
+        seen = getattr(self._target(self.context.snapshot()), "last_seen", None)
         return float(seen) if seen is not None else None
 
     def _begin_stroke(self, T_start: np.ndarray | None = None) -> Status:
