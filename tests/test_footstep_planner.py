@@ -282,6 +282,18 @@ def test_partial_plan_walks_toward_a_goal_beyond_the_known_map():
     assert exact.ok and not exact.partial and exact.subgoal is None
 
 
+def test_a_partial_plan_starts_from_toes_under_a_table_top():
+    """Standing at a table with the toes under its top (the box pick-up stance), the cells the
+    feet stand on border the table's edge; they must still be the walking graph's start, or no
+    known ground toward a goal beyond the map is reachable (door_carry_valve seed 3)."""
+    h = terrain([(0.14, 1.0, -0.6, 0.6, 0.72)])  # the top's edge 1.5 cm ahead of the toes (seed 3)
+    h[:, 200:] = np.nan  # never seen beyond x = 3 m
+    plan = plan_footsteps(LEFT, RIGHT, (4.0, -2.0, 0.0), h, ORIGIN, RES, partial=True)
+    assert plan.ok and plan.partial, plan.reason
+    assert_walkable(plan.footsteps)
+    assert plan.subgoal[0] > 1.5  # past the table, toward the goal
+
+
 def test_a_goal_stance_in_collision_is_backed_off_along_its_facing():
     table = (1.0, 1.8, 0.55, 1.15, 0.75)  # a table top's edge 5 cm ahead of the goal's body box
     pts = box_points([table])

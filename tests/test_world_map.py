@@ -489,6 +489,39 @@ def test_heightmap_cells_keep_their_top_layer_and_remember_tiles_left_behind():
     assert abs(back.height_at(0.55, 0.55) - 0.30) < 0.02 and abs(back.height_at(-0.31, -0.31) - 1.2) < 1e-6
 
 
+def test_a_misplaced_scan_line_a_few_cm_up_does_not_stick_over_the_floor():
+    """A scan placed with a pose a degree off lands floor returns metres away 5-7 cm high (issue
+    7, door_carry_valve seed 1: stripes across the floor before the valve). With the map's merge
+    threshold such a layer merges with the floor seen before and after it; a 13 cm step still
+    replaces the floor, and the floor glimpsed below it does not pull it down."""
+    mp = M.MapParams()
+    rng = np.random.default_rng(1)
+
+    def layer(z, n, x=(0.541, 0.559)):  # points in one cell
+        return np.c_[rng.uniform(*x, (n, 2)), rng.normal(z, 0.005, n)]
+
+    for first in (True, False):  # the stripe seen first, or after the floor
+        g = M.HeightGrid(band=mp.height_band, merge=mp.height_merge, size=4.0, tile=0.5)
+        g.follow(np.array([0.0, 0.0]))
+        batches = [layer(0.065, 3)] + [layer(0.0, 4) for _ in range(8)]
+        if not first:
+            batches.insert(0, batches.pop())
+        for i, b in enumerate(batches):
+            g.insert(b, float(i))
+        assert g.snapshot().height_at(0.55, 0.55) < 0.03
+    g = M.HeightGrid(band=mp.height_band, merge=mp.height_merge, size=4.0, tile=0.5)
+    g.follow(np.array([0.0, 0.0]))
+    for i, b in enumerate([layer(0.0, 20), layer(0.13, 10), layer(0.0, 20)]):
+        g.insert(b, float(i))
+    assert abs(g.snapshot().height_at(0.55, 0.55) - 0.13) < 0.01
+    # The band alone (the old rule) kept the stripe for good.
+    old = M.HeightGrid(band=mp.height_band, size=4.0, tile=0.5)
+    old.follow(np.array([0.0, 0.0]))
+    for i, b in enumerate([layer(0.065, 3)] + [layer(0.0, 4) for _ in range(8)]):
+        old.insert(b, float(i))
+    assert old.snapshot().height_at(0.55, 0.55) > 0.05
+
+
 def _grid_points(a0, a1, b0, b1, step=0.025):
     a, b = np.meshgrid(np.arange(a0, a1, step), np.arange(b0, b1, step), indexing="ij")
     return a.ravel(), b.ravel()

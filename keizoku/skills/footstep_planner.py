@@ -528,7 +528,14 @@ class _Terrain:
         if r > 0:
             ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
             grown = cv2.dilate(blocked.astype(np.uint8), ker) > 0
-            blocked = (grown & ~self._near(Hc, Wc, k)) | blocked
+            # Near the start and the goal, the clearance is waived out to one cell beyond it:
+            # a robot standing closer than the clearance to a table must be able to step away.
+            blocked = (grown & ~self._near(Hc, Wc, k, reach=r + 2)) | blocked
+        # The cells the robot stands on (and the goal stance, whose footholds are checked) are
+        # passable whatever borders them: standing with its toes under a table top, the start
+        # cell borders the table's edge, and a blocked start cut the whole graph off
+        # (door_carry_valve seed 3: no frontier from the box pick-up stance).
+        blocked &= ~self._near(Hc, Wc, k, reach=1)
         free = ~blocked
         idx = np.arange(Hc * Wc).reshape(Hc, Wc)
         rows, cols, wts = [], [], []
@@ -594,14 +601,15 @@ class _Terrain:
                     break
         return out
 
-    def _near(self, Hc: int, Wc: int, k: int) -> np.ndarray:
-        """Coarse cells around the start and the goal stance, which the clearance must not cut off."""
+    def _near(self, Hc: int, Wc: int, k: int, reach: int = 2) -> np.ndarray:
+        """Coarse cells within ``reach`` cells of the start and the goal stance (the clearance
+        must not cut them off)."""
         out = np.zeros((Hc, Wc), bool)
         cres = k * self.res
         for x, y in self.keep_free:
             c = int(math.floor((x - self.origin[0]) / cres))
             r = int(math.floor((y - self.origin[1]) / cres))
-            out[max(0, r - 2): max(0, r + 3), max(0, c - 2): max(0, c + 3)] = True
+            out[max(0, r - reach): max(0, r + reach + 1), max(0, c - reach): max(0, c + reach + 1)] = True
         return out
 
     def goal_distance(self, x: float, y: float) -> float:

@@ -89,6 +89,13 @@ class MapParams:
         height_band: thickness of a cell's top layer [m] (5 sigma of the laser noise): points more
             than this below a cell's top belong to a lower surface (a wall's foot, the floor under
             a step's edge) and do not pull its height down.
+        height_merge: a batch's top layer within this of a cell's stored layer merges with it;
+            farther above replaces it, farther below is ignored [m]. Wider than the band: scans
+            placed with a pose a degree off land floor returns 2-3 m away up to 7 cm high, and
+            with the band's 5 cm such a layer, once in a cell, replaced the floor there and the
+            floor seen later was ignored as lower (door_carry_valve seed 1: stripes 5-7 cm high
+            across the floor before the valve made its stance 'uneven ground'). Narrower than
+            the lowest step the map must resolve (10 cm).
         map_above_base: the map's vertical extent: returns higher than this above ``base_link``
             (1.6 m: 2.65 m above the floor for a standing robot) are dropped as ``above_map``.
             What the map is for (footholds, body-box collision, planes to step on, targets within
@@ -112,6 +119,7 @@ class MapParams:
     height_resolution: float = 0.02
     height_window: float = 8.0
     height_band: float = 0.05
+    height_merge: float = 0.08
     map_above_base: float | None = 1.6
     ceiling_above_base: float = 1.0
     recentre_distance: float = 1.5
@@ -1610,9 +1618,10 @@ class HeightGrid:
 
     Per cell it keeps the running statistics (count, mean, M2) of its **top layer**: the points
     within ``band`` of the highest surface seen in it. A batch's points in a cell are first cut to
-    their own top layer, then merged: a batch layer more than ``band`` above the stored one replaces
-    it (a higher surface: the cell holds a step's edge or a wall), one more than ``band`` below is
-    ignored (the floor glimpsed under an edge), otherwise the two merge (Chan's parallel update).
+    their own top layer, then merged: a batch layer more than ``merge`` (>= ``band``) above the
+    stored one replaces it (a higher surface: the cell holds a step's edge or a wall), one more
+    than ``merge`` below is ignored (the floor glimpsed under an edge), otherwise the two merge
+    (Chan's parallel update; ``MapParams.height_merge`` says why wider than the band).
     This is a robust max: unbiased on flat ground (a plain max would sit ~1.5 sigma of the laser
     noise high), yet the top of anything vertical in a cell wins.
 
@@ -1627,11 +1636,14 @@ class HeightGrid:
     """
 
     _spare: tuple[np.ndarray, ...] | None = None  # class defaults: grids pickled before copy-on-write
+    merge = 0.05  # and before height_merge
     _shared = False
 
     def __init__(self, resolution: float = 0.02, size: float = 8.0, band: float = 0.05,
-                 recentre_distance: float = 1.5, tile: float = 1.0, max_tiles: int = 1600):
+                 recentre_distance: float = 1.5, tile: float = 1.0, max_tiles: int = 1600,
+                 merge: float | None = None):
         self.resolution = float(resolution)
+        self.merge = float(band if merge is None else max(merge, band))  # see MapParams.height_merge
         self.tile = max(1, int(round(tile / resolution)))  # cells per tile edge
         self.tiles = max(2, int(round(size / (self.tile * resolution))))  # tiles per window edge
         self.n = self.tile * self.tiles
@@ -1803,8 +1815,8 @@ class HeightGrid:
         ma = flat_mean.take(uniq).astype(float)
         m2a = flat_m2.take(uniq).astype(float)
         with np.errstate(invalid="ignore"):
-            replace = (na == 0) | (mb > ma + self.band)
-            keep = mb < ma - self.band
+            replace = (na == 0) | (mb > ma + self.merge)
+            keep = mb < ma - self.merge
         keep &= ~replace
         # Per cell: replace -> the batch's layer, keep -> the stored one, otherwise the merge.
         # The merge is computed everywhere and the other two cases written over it in place.
@@ -2392,7 +2404,7 @@ class MapAccumulator:
         self.plane_params = plane_params
         self.voxels = VoxelMap(params.voxel_size, params.max_voxels, params.evict_to, params.max_count)
         self.grid = HeightGrid(params.height_resolution, params.height_window, params.height_band,
-                               params.recentre_distance, params.height_tile)
+                               params.recentre_distance, params.height_tile, merge=params.height_merge)
         self.planes: tuple[Plane, ...] = ()
         self.planes_stamp = -math.inf
         self.stamp = -math.inf
