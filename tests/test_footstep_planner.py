@@ -294,6 +294,22 @@ def test_a_partial_plan_starts_from_toes_under_a_table_top():
     assert plan.subgoal[0] > 1.5  # past the table, toward the goal
 
 
+def test_a_partial_plan_passes_over_the_filled_shadow_behind_a_step_for_good_ground():
+    """The known ground nearest a goal beyond the map can be the hole-filled shadow behind a step
+    (a ramp of interpolated heights, uneven footholds everywhere): the subgoal is then the good
+    ground a little farther back, on the step's top (door_carry_valve seed 4)."""
+    X, _ = grid()
+    h = terrain([(0.8, 1.6, -3.0, 3.0, 0.14)])
+    shadow = (X >= 1.6) & (X < 2.5)
+    h[shadow] = (0.13 * (2.5 - X[shadow]) / 0.9).astype(np.float32)
+    h[X >= 2.5] = np.nan
+    plan = plan_footsteps(LEFT, RIGHT, (5.0, 0.0, 0.0), h, ORIGIN, RES, partial=True)
+    assert plan.ok and plan.partial, plan.reason
+    assert_walkable(plan.footsteps)
+    assert 0.8 < plan.subgoal[0] < 1.6  # on the step's top, not the shadow
+    assert all(f.z > 0.12 for f in plan.footsteps[-2:])
+
+
 def test_a_goal_stance_in_collision_is_backed_off_along_its_facing():
     table = (1.0, 1.8, 0.55, 1.15, 0.75)  # a table top's edge 5 cm ahead of the goal's body box
     pts = box_points([table])

@@ -105,8 +105,9 @@ class PlannerParams:
             through and closes the ones it does not, where the search would otherwise flood) [m].
         frontier_margin, frontier_progress, frontier_tries: receding-horizon planning (``partial``
             plans): a subgoal lies at least ``frontier_margin`` inside the known area and at least
-            ``frontier_progress`` nearer the goal than the start; at most ``frontier_tries``
-            subgoals are planned to [m, m, -].
+            ``frontier_progress`` nearer the goal than the start; of the
+            ``frontier_candidates`` nearest the goal (0.3 m apart), those on good footholds are
+            planned to, at most ``frontier_tries`` of them [m, m, -, -].
     """
 
     foot_length: float = 0.25
@@ -144,6 +145,7 @@ class PlannerParams:
     frontier_margin: float = 0.30
     frontier_progress: float = 0.30
     frontier_tries: int = 3
+    frontier_candidates: int = 32
 
 
 # (dx forward, extra lateral beyond the spacing, outward turn) of the swing foot in the stance
@@ -779,15 +781,26 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
         if not partial or terrain.height is None:
             return done([], False, reason, expanded)
         terrain.keep_free = [(mx, my)]  # the clearance must not cut the start off (as for the heuristic)
+        # Many candidates, their footholds checked at once: the nearest the goal are often at the
+        # edge of what the laser saw, on the hole-filled shadow behind a step (door_carry_valve
+        # seed 4: the eight nearest all 'uneven'), while good ground lies a little farther back.
         subs = terrain.frontier_goals((mx, my), (gx, gy), p.heuristic_cell, p.heuristic_clearance,
-                                      p.frontier_margin, p.frontier_progress)
+                                      p.frontier_margin, p.frontier_progress, count=p.frontier_candidates)
+        if not subs:
+            return done([], False, f"{reason} (and no reachable known ground is "
+                                   f"{p.frontier_progress:.2f} m nearer the goal)", expanded)
+        sxy = np.array(subs, float)
+        far = np.hypot(gx - sxy[:, 0], gy - sxy[:, 1]) > 0.5
+        # Face the goal from the subgoal (the next plan walks on that way); near it, its yaw.
+        syaws = np.where(far, np.arctan2(gy - sxy[:, 1], gx - sxy[:, 0]), gyaw)
+        feet = [goal_feet((float(x), float(y), float(t)), p.spacing) for (x, y), t in zip(sxy, syaws)]
+        fok, fz, _ = terrain.footholds(np.array([[f.x, f.y, f.yaw] for pair in feet for f in pair]))
+        fok, fz = fok.reshape(-1, 2).all(axis=1), fz.reshape(-1, 2)
+        good = fok & (np.abs(fz[:, 0] - fz[:, 1]) <= 0.02)
         tried = 0
-        for sx, sy in subs:
-            # Face the goal from the subgoal (the next plan walks on that way); near it, its yaw.
-            syaw = math.atan2(gy - sy, gx - sx) if math.hypot(gx - sx, gy - sy) > 0.5 else gyaw
-            sl, sr = goal_feet((sx, sy, syaw), p.spacing)
-            sok, sz, _ = terrain.footholds(np.array([[f.x, f.y, f.yaw] for f in (sl, sr)]))
-            if not sok.all() or abs(sz[0] - sz[1]) > 0.02 or body_hits(sx, sy, syaw, float(min(sz))):
+        for i in np.flatnonzero(good):
+            sx, sy, syaw = float(sxy[i, 0]), float(sxy[i, 1]), float(syaws[i])
+            if body_hits(sx, sy, syaw, float(fz[i].min())):
                 continue
             tried += 1
             sub = plan_footsteps(left, right, (sx, sy, syaw), height, origin, resolution, planes, collides,
