@@ -290,7 +290,8 @@ class WalkBehaviour(SkillBehaviour):
             z0 = min(a.z, b.z)
             own |= ((np.abs(u) <= size[0] / 2 + 0.05) & (np.abs(v) <= size[1] / 2 + 0.05)
                     & (pts[:, 2] >= z0 + 0.05) & (pts[:, 2] <= z0 + size[2] + 0.05))
-        return CollisionMap(pts[~own], counts[~own], resolution=0.05)
+        return CollisionMap(pts[~own], counts[~own], resolution=0.05,
+                            min_count=int(self.params["collision_min_count"]))
 
     def _adopt(self, steps: list[Footstep], goal_map, goal_gait, partial: bool = False) -> None:
         if partial:
@@ -549,6 +550,9 @@ class WalkSkill(Skill):
         Parameter("horizon_steps", "int", 4, "footsteps of a partial plan walked before re-planning"),
         Parameter("foot_band", "float", 0.22, "band above the soles left out of the collision check [m] "
                   "(steps are stepped on, §4.6.2; above the 0.16 m highest step and its 5 cm octree cells)"),
+        Parameter("collision_min_count", "int", 2, "map voxels seen fewer times are left out of the collision "
+                  "check (stray single returns: door_carry_valve seed 7's place stance was 'in collision' "
+                  "with a few count-1 voxels in free space, 0.25 m behind it too)"),
     )
     preconditions = (controller_ready, joints_below(LEG_LIMIT_C, ("hip", "knee", "ankle")))
     hold_conditions = (upright,)
