@@ -20,6 +20,7 @@ import pytest
 from keizoku.benchmarks.walking import GroundTruthScorer
 from keizoku.executive import Mission, Runner
 from keizoku.sim.backend import SimBackend
+from keizoku.sim.robot import CAMERA_HEIGHT, CAMERA_WIDTH
 from keizoku.sim.scenes import BOX_SIZE
 from keizoku.skills.carry import APPROACH_DISTANCE, box_stance
 from keizoku.world_model.estimator import Estimator
@@ -221,10 +222,29 @@ def test_missed_grasp_is_retried_once_then_fails_with_the_reason():
     close 4 cm from the grasp frames, so the hands report "closed", not "holding" (or a palm
     misses the face). The skill retries once from a fresh (equally wrong) recognition, then fails.
     (With the bias lifted after the first miss, the retry succeeds: an experiment, not a test.)"""
-    t = Trial("table", 1, bias=(0.0, 0.04, 0.0), biased=10**6, carry=False).run()
+    t = Trial("table", 1, bias=(0.0, 0.04, 0.0), biased=10**6, carry=False)
+    # While it waits for the fresh recognition, the head camera looks at the box: the box's centre
+    # is in its image (with the head at rest it is below the image).
+    in_view = []
+    fovy = math.radians(float(t.sim.model.camera("head_camera").fovy[0]))
+
+    def watch(runner) -> None:
+        pick = next((n for n in runner.tree.nodes if n.name == "pick_up"), None)
+        if pick is None or getattr(pick, "_phase", "") != "back_off" or pick.in_phase() < 0.9:
+            return
+        cam = t.sim.data.body("head_camera")  # x along the optical axis, z up
+        p = np.asarray(cam.xmat).reshape(3, 3).T @ (t.box()[0] - cam.xpos)
+        h, w = CAMERA_HEIGHT, CAMERA_WIDTH
+        half_v = fovy / 2
+        half_h = math.atan(math.tan(half_v) * w / h)
+        in_view.append(abs(math.atan2(p[2], p[0])) < half_v and abs(math.atan2(p[1], p[0])) < half_h)
+
+    t.runner.on_tree_tick.append(watch)
+    t.run()
     s = t.summary
     assert not s.success
     pick = t.node("pick_up")
+    assert in_view and all(in_view), in_view
     assert pick.attempts == 2 and len(pick.misses) == 2
     assert "missed grasp after 2 attempts" in pick.reason
     assert all("closed on nothing" in m or "no palm contact" in m for m in pick.misses), pick.misses

@@ -255,11 +255,21 @@ class WholeBodyController:
             if self.gaze_task is not None:
                 self.solver.remove_task(self.gaze_task)
                 self.gaze_task = None
+                self._torso_posture(with_neck=True)
             return
         self._gaze_point = np.asarray(point, dtype=float)
         if self.gaze_task is None:
             self.gaze_task = self.solver.add_axisalign_task("head_camera", np.array([1.0, 0, 0]), np.array([1.0, 0, 0]))
             self.gaze_task.configure("gaze", "soft", 0.5)
+            # The neck leaves the rest posture while it gazes: held there (weight 1 against the
+            # gaze's 0.5) it pitched 15 of the 39 deg it can, and the box on the table stayed
+            # below the image from the grasp stance (32 deg below the optical axis).
+            self._torso_posture(with_neck=False)
+
+    def _torso_posture(self, with_neck: bool) -> None:
+        self.solver.remove_task(self.posture_task)
+        self.posture_task = self._joints_task({n: v for n, v in self._posture.items()
+                                               if not _is_arm(n) and (with_neck or not n.startswith("neck"))})
 
     def go_to_posture(self, name: str) -> None:
         if name not in POSTURES:

@@ -410,6 +410,7 @@ class PickUpBehaviour(_CarryBehaviour):
         self._T_box: np.ndarray | None = None  # gait frame, from the target of this attempt
         self._baseline_fz = 0.0
         self.carried_weight_n: float | None = None
+        self._gazing = False
 
     def _box_in_gait(self) -> tuple[np.ndarray, float] | None:
         got = _read_target(self.context.snapshot(), self.params["target"])
@@ -454,11 +455,34 @@ class PickUpBehaviour(_CarryBehaviour):
             self.goto("abort")
         return Status.RUNNING
 
+    # Phases in which the head camera looks at the box (see ``_gaze``).
+    GAZE_PHASES = frozenset({"back_off"})
+
+    def _gaze(self) -> None:
+        """After a miss, point the head camera at the box until a fresh recognition comes: with the
+        head at rest the box on the table is below the image from the grasp stance, and the retry
+        waited in vain (door_carry_valve seeds 3 and 8: no recognition after the approach's last,
+        8 s before the grasp). Only then: looking down all through the grasp changed the first
+        attempt's posture and lift (test_carry's wrist load after the lift fell to 30 of 39 N)."""
+        if self._phase in self.GAZE_PHASES and self._T_box is not None:
+            self.controller.look_at(self._T_box[:3, 3])
+            self._gazing = True
+        elif self._gazing:
+            self.controller.look_at(None)
+            self._gazing = False
+
+    def terminate(self, new_status: Status) -> None:
+        if getattr(self, "_gazing", False):
+            self.controller.look_at(None)
+            self._gazing = False
+        super().terminate(new_status)
+
     def step(self) -> Status:
         bad = self.guard()
         if bad is not None:
             return bad
         c = self.controller
+        self._gaze()
         phase = self._phase
 
         if phase == "lean":
@@ -648,7 +672,7 @@ class PickUpSkill(Skill):
     description = ("grasp the recognised box from the table with a two-hand squeeze and lift it clear; "
                    "the box stays held (base-frame hand targets, hands closed) after the skill ends")
     category = Category.MANIPULATION
-    resources = frozenset({"arms", "legs", "base"})
+    resources = frozenset({"arms", "legs", "base", "head"})  # the head looks at the box after a miss
     reads = ("control", "pose", "targets")
     parameters = (
         Parameter("target", "str", "box", "world-model target id of the box"),
