@@ -90,12 +90,13 @@ class MapParams:
             than this below a cell's top belong to a lower surface (a wall's foot, the floor under
             a step's edge) and do not pull its height down.
         height_merge: a batch's top layer within this of a cell's stored layer merges with it;
-            farther above replaces it, farther below is ignored [m]. Wider than the band: scans
-            placed with a pose a degree off land floor returns 2-3 m away up to 7 cm high, and
-            with the band's 5 cm such a layer, once in a cell, replaced the floor there and the
-            floor seen later was ignored as lower (door_carry_valve seed 1: stripes 5-7 cm high
-            across the floor before the valve made its stance 'uneven ground'). Narrower than
-            the lowest step the map must resolve (10 cm).
+            farther above replaces it, farther below is ignored [m]. Wider than the band: in
+            door_carry_valve seed 1 the floor before the valve held straight stripes 5-7 cm high
+            (scan lines placed with a pose about a degree off, most likely: at 2-3 m that lifts
+            floor returns by 4-5 cm) that made the valve stance 'uneven ground'. With the band's
+            5 cm as the threshold, such a layer, once in a cell, replaced the floor there and the
+            floor seen later was ignored as lower; with 8 cm the two merge and the floor's many
+            returns win. Narrower than the lowest step the map must resolve (10 cm).
         map_above_base: the map's vertical extent: returns higher than this above ``base_link``
             (1.6 m: 2.65 m above the floor for a standing robot) are dropped as ``above_map``.
             What the map is for (footholds, body-box collision, planes to step on, targets within
