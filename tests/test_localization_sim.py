@@ -114,3 +114,19 @@ def test_mode_switches_change_the_model_not_the_estimate():
     assert node.pf.model.name == "skate"
     assert world.value("pose").mean[0] > driven[0] + 0.25 + 0.5
     assert np.all(np.isfinite(world.value("pose").cov))
+
+
+def test_gait_only_localization_publishes_the_gait_odometry_and_the_map_builds_on_it():
+    """``--localization gait`` (the thesis's feed-forward baseline): the pose is the gait
+    generator's odometry, no SLAM correction exists, and the map and the recognisers run on that
+    pose (before, nothing published a pose, the map waited for one and the door was never seen:
+    every door_carry_valve trial failed at 8 s with "no 'door' target")."""
+    from keizoku.executive.runner import Runner
+
+    r = Runner("door_valve", seed=0, localization="gait", max_seconds=30.0)
+    assert r.run_until(lambda run: "door" in (run.world.value("targets") or {}), timeout=12.0), \
+        "no door target on the gait-only pose"
+    pose = r.world.value("pose")
+    assert pose.source == "gait" and r.world.value("odom_correction") is None
+    assert r.world.value("map") is not None
+    assert set(r.world.value("pose_sources")) == {"gait", "pf"}

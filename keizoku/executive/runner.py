@@ -134,9 +134,10 @@ class Runner:
         thermal_limiter: hand the world model's per-joint torque limits (Eq. 3.14, from the
             joint-temperature estimator) to the controller's thermal torque limiter every tree
             tick (thesis ch. 3 §4-5): it acts only on a joint whose torque exceeds its limit.
-        localization: ``fused`` (the default estimators above) or ``gait``: no localization
-            estimator, so skills plan on the gait generator's odometry alone (the thesis's
-            feed-forward baseline, ch. 6 §3.2).
+        localization: ``fused`` (the default estimators above) or ``gait``: localization
+            publishes the gait generator's odometry alone (no visual odometry, no SLAM), so the
+            map, the recognisers and the skills run on it (the thesis's feed-forward baseline,
+            ch. 6 §3.2).
         checkpoint: write world-model checkpoints into this directory every
             ``checkpoint_period`` sim seconds and at the end (default: the ``resume`` directory
             when resuming, so a resumed run keeps checkpointing; else none).
@@ -227,10 +228,14 @@ class Runner:
         from keizoku.world_model.estimators import MapBuilder, ThermalEstimatorNode
 
         self.add_estimator(ThermalEstimatorNode())
-        if with_sensors and self.localization == "fused":
+        if with_sensors:
             from keizoku.world_model.localization.node import LocalizationConfig, LocalizationNode
 
-            self.add_estimator(LocalizationNode(config=LocalizationConfig(seed=self.seed)))
+            fused = self.localization == "fused"
+            # gait: the same node without VO and SLAM, publishing the gait generator's odometry
+            # as the pose, so the map, the recognisers and the skills all run on it.
+            self.add_estimator(LocalizationNode(config=LocalizationConfig(
+                seed=self.seed, use_vo=fused, use_slam=fused, publish=self.localization)))
         if with_sensors:
             self.add_estimator(MapBuilder())
             from keizoku.skills.recognition import recognition_estimators

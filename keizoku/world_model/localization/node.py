@@ -96,6 +96,10 @@ class LocalizationConfig:
     vo: VOParams = field(default_factory=VOParams)
     use_vo: bool = True
     use_slam: bool = True
+    # What the node publishes as world ``pose``: ``fused`` (the PF with the SLAM correction) or
+    # ``gait`` (the gait generator's feed-forward odometry alone: the thesis's baseline, ch. 6
+    # §3.2; run it with use_vo and use_slam off).
+    publish: str = "fused"
     virtual_scan_height: float = VIRTUAL_SCAN_HEIGHT
     virtual_scan_thickness: float = 0.6
     virtual_scan_bins: int = VIRTUAL_SCAN_BINS
@@ -226,6 +230,8 @@ class LocalizationNode(Estimator):
                  initial_pose: np.ndarray | None = None):
         self.config = config or LocalizationConfig()
         c = self.config
+        if c.publish not in ("fused", "gait"):
+            raise ValueError(f"LocalizationConfig.publish must be 'fused' or 'gait', not {c.publish!r}")
         self.kin = HeadKinematics(tuple(joint_names), frames=(CAMERA_FRAME, LIDAR_FRAME))
         # ``stand``: the gait model fed the gait target (zero at rest) without the walking bias, so
         # a standing robot does not creep; its sigmas stay the walk's (conservative).
@@ -478,7 +484,10 @@ class LocalizationNode(Estimator):
             world.write("odom_correction", T, t)
         self.sources = est
         world.write("pose_sources", PoseSources(est), t)
-        world.write("pose", est["pf_slam"] if "pf_slam" in est else est["pf"], t)
+        if self.config.publish == "gait":
+            world.write("pose", est["gait"], t)
+        else:
+            world.write("pose", est["pf_slam"] if "pf_slam" in est else est["pf"], t)
 
     # --- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
