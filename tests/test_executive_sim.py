@@ -281,3 +281,23 @@ def test_the_runner_hands_the_thermal_torque_limits_to_the_controller(tmp_path):
     off = Runner(walk_tree(tmp_path, 0.2), backend=flat(), thermal_limiter=False)
     off.run_until(lambda r: r.tree.count >= 3, timeout=10.0)
     assert off.controller.torque_limits is None
+
+
+def test_a_gaze_frees_the_neck_and_keeps_the_torso_lean(tmp_path):
+    """While the head gazes, the neck leaves the rest posture (held there, it pitched 15 of its
+    39 deg toward a box on a table); starting or ending the gaze keeps a lean the torso holds (the
+    torso's posture task is rebuilt then: it once dropped pick_up's lean on its retry)."""
+    tree = yaml_tree(tmp_path, "{type: skill, skill: stand, name: wait, params: {duration: 6.0}}")
+    runner = Runner(tree, backend=flat())
+    runner.run_until(1.5)
+    wbc = runner.controller
+    wbc.lean(0.2)
+    wbc.look_at(np.array([0.45, 0.0, 0.75]))  # a box top half a metre ahead, gait frame
+    assert wbc.posture_task.get_joint("waist_pitch") == pytest.approx(0.2)
+    runner.run_until(3.5)
+    neck = float(runner.backend.data.joint("neck_pitch").qpos[0])
+    assert neck > np.radians(30.0), np.degrees(neck)
+    wbc.look_at(None)
+    assert wbc.posture_task.get_joint("waist_pitch") == pytest.approx(0.2)
+    runner.run_until(5.5)
+    assert float(runner.backend.data.joint("neck_pitch").qpos[0]) < neck - np.radians(15.0)

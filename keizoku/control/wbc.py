@@ -288,7 +288,9 @@ class WholeBodyController:
         joint = next(j for j in JOINTS if j.name == "waist_pitch")
         if not math.isfinite(waist_pitch):
             raise ValueError("waist pitch must be finite")
-        self.posture_task.set_joint("waist_pitch", float(min(max(waist_pitch, joint.lower), joint.upper)))
+        # Kept in the rest posture too: the torso's posture task is rebuilt when a gaze starts or ends.
+        self._posture["waist_pitch"] = float(min(max(waist_pitch, joint.lower), joint.upper))
+        self.posture_task.set_joint("waist_pitch", self._posture["waist_pitch"])
 
     def set_elbow_hint(self, side: str, point: np.ndarray | None, weight: float = 0.3) -> None:
         """Pull ``side``'s elbow softly toward ``point`` (gait frame; None removes the hint).
