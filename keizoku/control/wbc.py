@@ -143,7 +143,7 @@ class WholeBodyController:
         self._posture = posture
         # One posture task for the torso and head, one per arm: an arm's is lifted while its hand
         # has a target, so the rest posture does not fight the reach.
-        self.posture_task = self._joints_task({n: v for n, v in posture.items() if not _is_arm(n)})
+        self.posture_task = self._joints_task(self._torso_targets(with_neck=True))
         self._arm_posture: dict[str, object | None] = {
             side: self._joints_task({n: v for n, v in posture.items() if _is_arm(n) and n.startswith(side)})
             for side in ("left", "right")}
@@ -266,10 +266,14 @@ class WholeBodyController:
             # below the image from the grasp stance (32 deg below the optical axis).
             self._torso_posture(with_neck=False)
 
+    def _torso_targets(self, with_neck: bool) -> dict:
+        """The rest posture's torso and head joints (the neck's only ``with_neck``)."""
+        return {n: v for n, v in self._posture.items()
+                if not _is_arm(n) and (with_neck or not n.startswith("neck"))}
+
     def _torso_posture(self, with_neck: bool) -> None:
         self.solver.remove_task(self.posture_task)
-        self.posture_task = self._joints_task({n: v for n, v in self._posture.items()
-                                               if not _is_arm(n) and (with_neck or not n.startswith("neck"))})
+        self.posture_task = self._joints_task(self._torso_targets(with_neck))
 
     def go_to_posture(self, name: str) -> None:
         if name not in POSTURES:

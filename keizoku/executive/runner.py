@@ -236,7 +236,6 @@ class Runner:
             # as the pose, so the map, the recognisers and the skills all run on it.
             self.add_estimator(LocalizationNode(config=LocalizationConfig(
                 seed=self.seed, use_vo=fused, use_slam=fused, publish=self.localization)))
-        if with_sensors:
             self.add_estimator(MapBuilder())
             from keizoku.skills.recognition import recognition_estimators
 

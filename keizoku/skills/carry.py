@@ -461,9 +461,10 @@ class PickUpBehaviour(_CarryBehaviour):
     def _gaze(self) -> None:
         """After a miss, point the head camera at the box until a fresh recognition comes: with the
         head at rest the box on the table is below the image from the grasp stance, and the retry
-        waited in vain (door_carry_valve seeds 3 and 8: no recognition after the approach's last,
-        8 s before the grasp). Only then: looking down all through the grasp changed the first
-        attempt's posture and lift (test_carry's wrist load after the lift fell to 30 of 39 N)."""
+        waited in vain (door_carry_valve seed 8: the last detection 8 s before pick_up began, none
+        after). Only then: looking down all through the grasp (tried while the controller still
+        held the neck near rest) changed the first attempt's lift (test_carry's wrist load after
+        the lift fell to 30 of 39 N)."""
         if self._phase in self.GAZE_PHASES and self._T_box is not None:
             self.controller.look_at(self._T_box[:3, 3])
             self._gazing = True

@@ -786,9 +786,12 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
         # seed 4: the eight nearest all 'uneven'), while good ground lies a little farther back.
         subs = terrain.frontier_goals((mx, my), (gx, gy), p.heuristic_cell, p.heuristic_clearance,
                                       p.frontier_margin, p.frontier_progress, count=p.frontier_candidates)
-        if not subs:
+        def no_progress() -> FootstepPlan:
             return done([], False, f"{reason} (and no reachable known ground is "
                                    f"{p.frontier_progress:.2f} m nearer the goal)", expanded)
+
+        if not subs:
+            return no_progress()
         sxy = np.array(subs, float)
         far = np.hypot(gx - sxy[:, 0], gy - sxy[:, 1]) > 0.5
         # Face the goal from the subgoal (the next plan walks on that way); near it, its yaw.
@@ -811,8 +814,7 @@ def plan_footsteps(left: Footstep, right: Footstep, goal: Sequence[float], heigh
                 return sub
             if tried >= p.frontier_tries:
                 break
-        return done([], False, f"{reason} (and no reachable known ground is "
-                               f"{p.frontier_progress:.2f} m nearer the goal)", expanded)
+        return no_progress()
 
     def backed_off(reason: str) -> FootstepPlan:
         """The goal stance moved back along its facing, 5 cm at a time up to ``backoff``, to the
