@@ -93,6 +93,23 @@ def test_valve_ring_from_the_cloud(seed):
     assert v.detections >= 2
 
 
+def test_the_valve_in_the_gait_frame_from_the_standing_cloud_whatever_the_pose():
+    """After a walk up to the valve on gait-only odometry (drifting: the map target carries its
+    error), the standing fix, made from the scans taken since the robot stopped and placed by
+    kinematics alone, is where the wheel is relative to the robot."""
+    tr = run_recognition("valve", seed=0, walk=(1.3, 0.0, 0.0), stand_s=1.0, after_walk_s=2.5,
+                         kinds=("valve",), pose="gait")
+    assert not tr.fell
+    v = tr.targets()["valve"]
+    assert v.standing is not None and "valve" in tr.standing_errors
+    walked_until = max(t for t, _, _, walking in tr.detections if walking)
+    assert v.standing.since > walked_until - 1.0  # of this standing period, not the one before the walk
+    e = tr.standing_errors["valve"]
+    assert e["position_m"] < 0.015 and e["angle_deg"] < 2.0, e  # 1.0 cm, 0.5 deg
+    world = tr.world
+    assert world.value("standing_cloud").revolutions == 2
+
+
 def test_box_from_the_checkerboard():
     """Turn toward the table looking at it; the box's pose from PnP (true base pose, see the module doc)."""
     tr = run_recognition("table", seed=0, walk=(0.0, 0.0, 1.45), look=(0.0, 1.3, 0.9), stand_s=0.5,
@@ -320,3 +337,29 @@ def test_search_region_keeps_the_recogniser_to_where_the_mission_expects_the_tar
                      ({"valve": ((0, math.nan), 1.0)}, "finite"), ({"valve": 3.0}, "((x, y), radius)")):
         with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
             recognition_estimators(("valve", "box"), bad)
+
+
+def _visible_rim(centre: np.ndarray, viewpoint: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Points on the half of a rim tube (centre line radius VALVE_RADIUS, axis along +x) that faces
+    ``viewpoint``: what a laser sees of a real tube, not of its centre line."""
+    th, ph = rng.uniform(0, 2 * math.pi, (2, 40 * n))
+    radial = np.stack([np.zeros_like(th), np.sin(th), np.cos(th)], axis=1)
+    normal = np.cos(ph)[:, None] * radial - np.sin(ph)[:, None] * np.array([1.0, 0.0, 0.0])
+    p = centre + M.VALVE_RADIUS * radial + M.VALVE_TUBE * normal
+    facing = np.einsum("ij,ij->i", normal, p - viewpoint) < 0
+    p = p[facing]
+    return p[rng.choice(len(p), n, replace=False)]
+
+
+@pytest.mark.parametrize("viewpoint", [(0.45, -0.1, 1.6), (-1.2, 0.0, 1.75)])
+def test_the_wheel_centre_seen_from_above_is_not_raised_by_the_tube(viewpoint):
+    """From the valve stance the head is 0.5 m above the wheel: the tube's visible half lies above
+    its centre line at the rim's top and in front of it at the bottom, which raised a circle fitted
+    to it by 6 mm (3.5 mm from 2.2 m) before each return was moved back along its view ray."""
+    centre = np.array([1.0, 0.0, 1.1])
+    vp = np.array(viewpoint)
+    det = detect_valve(_visible_rim(centre, vp, 3000, np.random.default_rng(1)), vp)
+    assert det is not None
+    err = det.T_valve[:3, 3] - centre
+    assert np.linalg.norm(err) < 0.0025, err
+    assert abs(det.radius - M.VALVE_RADIUS) < 0.002

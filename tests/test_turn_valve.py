@@ -32,7 +32,8 @@ from keizoku.skills.manipulation import (
 )
 from keizoku.skills.turn_valve import ValveModel, ValveStance, valve_stance
 from keizoku.world_model.estimator import Estimator
-from keizoku.world_model.types import Target, matrix_to_pose6
+from keizoku.world_model.estimators import StandingCloudBuilder
+from keizoku.world_model.types import StandingFix, Target, matrix_to_pose6
 
 S = py_trees.common.Status
 
@@ -51,8 +52,13 @@ class ValveStandIn(Estimator):
     period = 0.5
 
     def __init__(self, sim: SimBackend, seed: int = 0, offset=(0.0, 0.0, 0.0), bias_m: float = 0.004,
-                 bias_deg: float = 0.5, jitter_m: float = 0.002, jitter_deg: float = 0.2):
+                 bias_deg: float = 0.5, jitter_m: float = 0.002, jitter_deg: float = 0.2, fix_offset=None):
         self.sim = sim
+        # With fix_offset, the target also carries a standing fix (as ValveRecogniser's on the
+        # standing cloud): the wheel relative to the measured base, off by fix_offset (target
+        # frame), once the feet have stood still for a lidar revolution's 1 s.
+        self.fix_offset = None if fix_offset is None else np.asarray(fix_offset, dtype=float)
+        self._since: float | None = None
         self.rng = np.random.default_rng([seed, 77])
         self.offset = np.asarray(offset, dtype=float)
         self.bias = np.r_[self.rng.uniform(-bias_m, bias_m, 3), np.radians(self.rng.uniform(-bias_deg, bias_deg, 3))]
@@ -84,10 +90,18 @@ class ValveStandIn(Estimator):
         T_map[:3, 3] += T_map[:3, :3] @ self.offset
         pose = matrix_to_pose6(T_map) + self.bias + self.jitter * self.rng.standard_normal(6)
         self.detections += 1
+        fix = None
+        if self.fix_offset is not None:
+            still = StandingCloudBuilder.standing_still(control)
+            self._since = (self._since if self._since is not None else frame.stamp) if still else None
+            if self._since is not None and frame.stamp - self._since >= 1.0:
+                T_gait = StandingCloudBuilder.base_pose(control) @ T_base_valve
+                T_gait[:3, 3] += T_gait[:3, :3] @ self.fix_offset
+                fix = StandingFix(matrix_to_pose6(T_gait), np.diag(self.jitter ** 2), self._since, frame.stamp)
         entry = world.get("targets")
         targets = dict(entry.value) if entry is not None and entry.value else {}
         targets["valve"] = Target("valve", "valve_wheel stand-in", pose, np.diag(self.jitter ** 2),
-                                  frame.stamp, self.detections)
+                                  frame.stamp, self.detections, standing=fix)
         world.write("targets", targets, frame.stamp)
 
 
@@ -106,7 +120,7 @@ class OffsetStance:
 
 
 def valve_runner(seed: int, offset=(0.0, 0.0, 0.0), turns: float = 1.0, hand: str = "right",
-                 direction: str = "ccw", max_seconds: float = 90.0, stance_error=(0.0, 0.0, 0.0)):
+                 direction: str = "ccw", max_seconds: float = 90.0, stance_error=(0.0, 0.0, 0.0), fix_offset=None):
     """A runner that approaches the valve (recognise-while-moving on the stand-in's target, to the
     skill's stance, off by ``stance_error``: see :class:`OffsetStance`) and turns it. Returns
     (runner, turn_valve node, stand-in)."""
@@ -122,7 +136,7 @@ def valve_runner(seed: int, offset=(0.0, 0.0, 0.0), turns: float = 1.0, hand: st
 
     runner = Runner(Mission.from_function(build, name="turn_valve_test", max_seconds=max_seconds), backend=sim,
                     default_estimators=False)
-    stand_in = ValveStandIn(sim, seed, offset)
+    stand_in = ValveStandIn(sim, seed, offset, fix_offset=fix_offset)
     runner.add_estimator(stand_in)
     return runner, nodes["turn"], stand_in
 
@@ -183,6 +197,29 @@ def test_turns_the_valve_a_full_turn_without_falling():
     assert abs(math.degrees(node.turned) - 360 * turns) < 10.0, (node.turned, turns)
     assert len(node.strokes) >= 3 and all(s["held"] for s in node.strokes)
     assert sim.read().hand_state["right"] == "open"
+
+
+def test_the_grasp_goes_where_the_standing_fix_puts_the_wheel_not_the_map_target():
+    # The map target 5 cm high (where the wheel is in the map frame, read back through a pose
+    # that has moved since): alone it misses the rim (the next test). The standing fix is right.
+    runner, node, _ = valve_runner(1, offset=(0.0, 0.0, 0.05), fix_offset=(0.0, 0.0, 0.0))
+    assert runner.run_until(lambda r: len(getattr(node, "grasps", ())) >= 1, timeout=60.0), node.stage
+    assert node.grasps[0]["source"] == "standing" and node.grasps[0]["ok"], node.grasps
+    assert node.walks == 0 and not node.misses
+    assert not runner.backend.fell()
+
+
+@pytest.mark.slow
+def test_a_stance_the_standing_fix_puts_out_of_reach_is_corrected_before_the_grasp():
+    # The map target 4 cm deep into the wall: the approach stops 4 cm short of the stance and the
+    # map-based check cannot see it. After the crouch the fix does: stand up, step, crouch, grasp.
+    runner, node, _ = valve_runner(0, offset=(0.04, 0.0, 0.0), fix_offset=(0.0, 0.0, 0.0))
+    assert runner.run_until(lambda r: len(getattr(node, "grasps", ())) >= 1, timeout=60.0), node.stage
+    assert node.walks == 1, node.walks
+    d, a, _ = node._stance_error()
+    assert d <= 0.02 and a <= math.radians(2.0)
+    assert node.grasps[0]["source"] == "standing" and node.grasps[0]["ok"], node.grasps
+    assert not runner.backend.fell()
 
 
 @pytest.mark.slow

@@ -7,7 +7,9 @@ controller, and steps, in the runner's order, the controller, the simulator, loc
 plan, optionally looking at a point. Ground truth is read here, for scoring only: each target's
 true frame is taken into the map frame through the gait-to-world tie of
 ``walking.GroundTruthScorer`` (made when the controller has settled, as the runner's scorer is)
-and compared with the fused ``targets`` and with every single detection.
+and compared with the fused ``targets`` and with every single detection; a target's standing fix
+(``StandingCloudBuilder``) is compared with the truth in the gait frame (the controller's measured
+base pose tied to the true one at the end).
 
 ``pose="truth"`` writes the true base pose (in the map frame) as world ``pose`` instead of
 running localization: it isolates a recogniser from localization error, as the map tests do, and
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from keizoku.benchmarks.walking import GroundTruthScorer, make_robot, step, towards
-from keizoku.world_model.estimators import MapBuilder
+from keizoku.world_model.estimators import MapBuilder, StandingCloudBuilder
 from keizoku.world_model.localization.node import LocalizationConfig, LocalizationNode
 from keizoku.world_model.store import WorldModel
 from keizoku.world_model.types import PoseEstimate, matrix_to_pose6, pose6_to_matrix
@@ -110,6 +112,8 @@ class RecognitionTrial:
     recognisers: list
     truth: dict[str, np.ndarray]
     errors: dict[str, dict[str, float]]  # fused target id -> error at the end
+    #: target id -> error of its standing fix (gait frame) at the end, for targets that have one
+    standing_errors: dict[str, dict[str, float]] = field(default_factory=dict)
     detections: list[tuple[float, str, np.ndarray, bool]] = field(default_factory=list)  # (t, id, T, walking)
     fell: bool = False
     sim_seconds: float = 0.0
@@ -148,6 +152,7 @@ def run_recognition(scene: str, seed: int = 0, walk: Sequence[float] | None = No
     loc = LocalizationNode(sim.joint_names, LocalizationConfig(seed=seed)) if pose != "truth" else None
     loc_world = WorldModel() if pose == "gait" else world
     builder = MapBuilder()
+    standing = StandingCloudBuilder()
     recs = recognition_estimators(kinds)
     due = [0.0] * len(recs)
     cpu = {r.name: 0.0 for r in recs}
@@ -173,6 +178,7 @@ def run_recognition(scene: str, seed: int = 0, walk: Sequence[float] | None = No
                 if "gait" in src:
                     world.write("pose", src["gait"], frame.stamp)
         builder.update(frame, status, world)
+        standing.update(frame, status, world)
         for i, r in enumerate(recs):
             if frame.stamp + 1e-9 >= due[i]:
                 due[i] = frame.stamp + r.period
@@ -200,12 +206,18 @@ def run_recognition(scene: str, seed: int = 0, walk: Sequence[float] | None = No
         state["walking"] = False
         ok = ok and step(sim, wbc, after_walk_s, on_tick)
     truth = true_targets(sim, state["T_mw"])
-    errors = {}
+    errors, standing_errors = {}, {}
+    gt = sim.ground_truth()
+    T_wb = np.eye(4)
+    T_wb[:3, :3], T_wb[:3, 3] = gt.base_rotation, gt.base_position
+    truth_gait = true_targets(sim, StandingCloudBuilder.base_pose(wbc.status) @ np.linalg.inv(T_wb))
     for tid, tgt in (world.value("targets") or {}).items():
         if tid in truth:
             errors[tid] = target_error(tid, tgt.matrix(), truth[tid])
+            if tgt.standing is not None:
+                standing_errors[tid] = target_error(tid, tgt.standing.matrix(), truth_gait[tid])
     return RecognitionTrial(scene=scene, seed=seed, pose_source=pose, world=world, recognisers=recs, truth=truth,
-                            errors=errors, detections=detections, fell=not ok or sim.fell(), sim_seconds=sim.time,
+                            errors=errors, standing_errors=standing_errors, detections=detections, fell=not ok or sim.fell(), sim_seconds=sim.time,
                             cpu_seconds=time.process_time() - t_cpu, recognition_cpu_s=cpu)
 
 

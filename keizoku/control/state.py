@@ -33,6 +33,10 @@ class MeasuredState:
     tilt: float  # rad, pelvis tilt from vertical
     dcm_error: np.ndarray  # (2,) DCM displacement from body rotation the servos did not command
     tilt_error: np.ndarray  # (2,) rad, measured pelvis tilt minus the commanded model's (x, y)
+    # (3,) gait frame: the base_link origin by forward kinematics from the soles (taken where the
+    # gait planned them) through the measured joints, weighted as the CoM; with base_rotation,
+    # where the base really is relative to the feet (body compliance included)
+    base_position: np.ndarray | None = None
 
 
 class StateEstimator:
@@ -82,6 +86,7 @@ class StateEstimator:
         cx, cy, cz = pin.centerOfMass(m, d, pin.KinematicLevel.VELOCITY, False).tolist()
         vcx, vcy, vcz = d.vcom[0].tolist()
         Rt = d.oMi[1].rotation.tolist()
+        bx, by, bz = d.oMi[1].translation.tolist()
         gx, gy, gz = gyro.tolist() if isinstance(gyro, np.ndarray) else (float(x) for x in gyro)
         # The gyro measures the pelvis rate in its own frame; the FK frame is the pelvis tilted.
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = Rt
@@ -100,6 +105,8 @@ class StateEstimator:
             c, s_ = math.cos(yaw), math.sin(yaw)
             dx, dy, dz = cx - px, cy - py, cz - pz
             com_s = (c * dx - s_ * dy + tx, s_ * dx + c * dy + ty, dz + tz)
+            ex_, ey_ = bx - px, by - py
+            base_s = (c * ex_ - s_ * ey_ + tx, s_ * ex_ + c * ey_ + ty, bz - pz + tz)
             # c' = w x (c - p_foot) + (J_com - J_foot) q'
             ux = wy * dz - wz * dy + vcx - fvx
             uy = wz * dx - wx * dz + vcy - fvy
@@ -116,13 +123,14 @@ class StateEstimator:
                 ay = Rf[1][0] * m0 + Rf[1][1] * m1 + Rf[1][2] * m2
                 mx, my = c * ax - s_ * ay, s_ * ax + c * ay
                 zmp_s = (tx - my / fz, ty + mx / fz)
-            per_side.append((fz, com_s, vel_s, zmp_s, yaw, tx, ty, tz))
-        (fl, com_l, vel_l, zmp_l, yaw_l, lx, ly, lz), (fr, com_r, vel_r, zmp_r, yaw_r, rx, ry, rz) = per_side
+            per_side.append((fz, com_s, vel_s, zmp_s, yaw, tx, ty, tz, base_s))
+        (fl, com_l, vel_l, zmp_l, yaw_l, lx, ly, lz, base_l), (fr, com_r, vel_r, zmp_r, yaw_r, rx, ry, rz, base_r) = per_side
         total = fl + fr
         wl = fl / total if total > CONTACT_FORCE else 0.5
         wr = 1.0 - wl
         com = [wl * com_l[0] + wr * com_r[0], wl * com_l[1] + wr * com_r[1], wl * com_l[2] + wr * com_r[2]]
         vel = [wl * vel_l[0] + wr * vel_r[0], wl * vel_l[1] + wr * vel_r[1], wl * vel_l[2] + wr * vel_r[2]]
+        base = [wl * base_l[0] + wr * base_r[0], wl * base_l[1] + wr * base_r[1], wl * base_l[2] + wr * base_r[2]]
         yaw_b = math.atan2(wl * math.sin(yaw_l) + wr * math.sin(yaw_r), wl * math.cos(yaw_l) + wr * math.cos(yaw_r))
         cb, sb = math.cos(yaw_b), math.sin(yaw_b)
         R_base = [[cb * r00 - sb * r10, cb * r01 - sb * r11, cb * r02 - sb * r12],
@@ -173,7 +181,8 @@ class StateEstimator:
         ev = self._evel
         dcm_error = (e_pos[0] + ev[0] / self.omega, e_pos[1] + ev[1] / self.omega)
         return MeasuredState(np.array(com), np.array(vf), np.array(dcm), np.array(zmp), {"left": fl, "right": fr},
-                             contact, np.array(R_base), tilt, np.array(dcm_error), np.array((th0, th1)))
+                             contact, np.array(R_base), tilt, np.array(dcm_error), np.array((th0, th1)),
+                             np.array(base))
 
 
 def tilt_quaternion(q_xyzw) -> tuple[float, float, float, float]:

@@ -225,7 +225,7 @@ class Runner:
 
     # --- composition ---------------------------------------------------------------------------
     def _add_default_estimators(self, with_sensors: bool) -> None:
-        from keizoku.world_model.estimators import MapBuilder, ThermalEstimatorNode
+        from keizoku.world_model.estimators import MapBuilder, StandingCloudBuilder, ThermalEstimatorNode
 
         self.add_estimator(ThermalEstimatorNode())
         if with_sensors:
@@ -237,6 +237,7 @@ class Runner:
             self.add_estimator(LocalizationNode(config=LocalizationConfig(
                 seed=self.seed, use_vo=fused, use_slam=fused, publish=self.localization)))
             self.add_estimator(MapBuilder())
+            self.add_estimator(StandingCloudBuilder())
             from keizoku.skills.recognition import recognition_estimators
 
             module = self.mission.module

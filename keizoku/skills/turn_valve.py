@@ -11,7 +11,12 @@ What the skill knows and where from
 -----------------------------------
 * The valve's **pose** comes from the world model's target (default ``"valve"``: origin at the
   wheel centre, x = the wheel axis pointing into the wall, z up; map frame), converted to the
-  controller's gait frame through ``SkillContext.gait_from_map``. Never from the simulator.
+  controller's gait frame through ``SkillContext.gait_from_map``; once the robot has stood still
+  for a lidar revolution, from the target's *standing fix* instead (``Target.standing``: the wheel
+  found on the scans taken since the feet last moved, placed by the encoders' kinematics alone,
+  already in the gait frame). The map chain carries the localization's changes between the scans
+  and the reach: door_carry_valve seeds 0 and 2 reached 3-4.6 cm from the rim that way and
+  missed; the fix was 1-1.5 cm off. Never from the simulator.
 * The valve's **object model** (:class:`ValveModel`) mirrors the scene's ``parts.add_valve``: rim
   centre line radius 0.20 m, tube radius 0.013 m, and grip marks on the rim's front surface every
   30 deg from the top at wheel angle 0 (the scene's grasp sites; a palm frame closes on the rim
@@ -31,7 +36,9 @@ What the skill knows and where from
   re-reads the recognition, with these corrections kept when it is the same wheel.
 
 Sequence: check the stance (a small corrective walk if it is off), crouch (the low wheels of the
-scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range), reach the pre-grasp
+scenes, 1.0-1.2 m, are out of reach of the standing arm's wrist range; the crouch's two lidar
+revolutions give the standing fix, and if the fix puts the stance out of tolerance the robot
+stands up and steps to it, at most twice in all), reach the pre-grasp
 stand-off and approach along the wheel axis (``manipulation.ReachGrasp``: close, tug test),
 turn, release, retract, return, regrasp ... until ``turns`` full turns are measured; then release,
 retract, bring the palm back to where it rested (a straight line, not a joint-space swing past the
@@ -166,6 +173,8 @@ UNREACH_S = 1.2
 # wheel made after the arm left it (door_carry_valve seed 0: while the arm was up the recogniser
 # published nothing new for 12 s, and the retry re-read the estimate that had just missed).
 FRESH_TIMEOUT_S = 6.0
+# After the crouch, wait at most this long for a standing fix of the wheel (see _locate).
+FIX_WAIT_S = 1.5
 
 
 @dataclass(frozen=True)
@@ -294,6 +303,8 @@ class TurnValveBehaviour(SkillBehaviour):
         self._then = "stand"
         self._t_clear = 0.0  # when the palm was back at rest after a missed grasp
         self._relocate = False  # the next regrasp re-reads the recognition (the rim was lost)
+        self._t_still = math.inf  # since when the robot has stood where it is (legs held by this skill)
+        self.source = ""  # where the last _locate read the wheel from: "standing" (fix) or "map"
 
     # --- helpers ---------------------------------------------------------------------------------
     @property
@@ -317,19 +328,33 @@ class TurnValveBehaviour(SkillBehaviour):
     def _since(self) -> float:
         return self.now - self._t
 
+    def _fix(self, target: Any) -> Any:
+        """The target's standing fix if it is of the robot's current standing period, else None."""
+        fix = getattr(target, "standing", None)
+        return fix if fix is not None and fix.covers(self._t_still) else None
+
     def _locate(self) -> str | None:
-        """Read the valve target (a fresh recognition) into the gait frame; the reason if it cannot."""
+        """Read the valve target (a fresh recognition) into the gait frame; the reason if it cannot.
+
+        The target's standing fix (found on lidar data taken since the robot last stood still,
+        placed without localization) is taken when there is one of this standing period: it is
+        where the wheel is relative to the feet. Otherwise the map target through the current pose.
+        """
         snap = self.context.snapshot()
         tid = self.params["target"]
         target = self._target(snap)
         if target is None:
             return f"no {tid!r} target in the world model (recognise the valve first)"
-        pose = getattr(target, "pose", target)
+        fix = self._fix(target)
         try:
-            T_map = pose6_to_matrix(np.asarray(pose, dtype=float))
-            T = self.model.frame(self.context.gait_from_map(snap) @ T_map)
+            if fix is not None:
+                T = self.model.frame(fix.matrix())
+            else:
+                T_map = pose6_to_matrix(np.asarray(getattr(target, "pose", target), dtype=float))
+                T = self.model.frame(self.context.gait_from_map(snap) @ T_map)
         except (ValueError, IndexError, TypeError) as exc:
             return f"target {tid!r}: {exc}"
+        self.source = "standing" if fix is not None else "map"
         previous, self._T_recognised = self._T_recognised, T.copy()
         if self._fit_offset is not None and previous is not None \
                 and np.linalg.norm(T[:3, 3] - previous[:3, 3]) < 0.02:
@@ -385,12 +410,16 @@ class TurnValveBehaviour(SkillBehaviour):
         timeout = self.params["timeout"]
         self._T_rest_palm = self.controller.palm_pose(self.side, "base")
         self._deadline = self.now + (timeout if timeout > 0 else 40.0 + 45.0 * self.params["turns"])
+        if self.controller.walking:  # a walk still finishing its step: check once it stands
+            why = self._locate()
+            if why:
+                return self.fail(why)
+            self._enter("walk")
+            return Status.RUNNING
+        self._t_still = self.now
         why = self._locate()
         if why:
             return self.fail(why)
-        if self.controller.walking:  # a walk still finishing its step: check once it stands
-            self._enter("walk")
-            return Status.RUNNING
         return self._check_stance()
 
     def _check_stance(self) -> Status:
@@ -427,15 +456,39 @@ class TurnValveBehaviour(SkillBehaviour):
     def _stage_walk(self) -> Status:
         if self.controller.walking or self.controller.state != "standing" or self._since() < 0.3:
             return Status.RUNNING
+        self._t_still = self.now
+        if self.source == "standing":
+            # A walk planned from a standing fix: the wheel stays where the fix put it in the gait
+            # frame (a short walk's own drift, 1-2 cm, is less than the map chain's error, and the
+            # next crouch brings a new fix). The map target would undo the correction.
+            return self._check_stance()
         why = self._locate()  # the recogniser kept updating it while we walked
         return self.fail(why) if why else self._check_stance()
+
+    def _stage_stand_up(self) -> Status:
+        return Status.RUNNING if self._since() < STAND_S else self._check_stance()
 
     def _stage_crouch(self) -> Status:
         if self._since() < CROUCH_S:
             return Status.RUNNING
+        # The crouch takes two lidar revolutions: a standing fix is usually there by now; if
+        # not, wait a little for one before settling for the map target.
+        if self._fix(self._target(self.context.snapshot())) is None and self._since() < CROUCH_S + FIX_WAIT_S:
+            return Status.RUNNING
         why = self._locate()
         if why:
             return self.fail(why)
+        if self.source == "standing" and self.walks < 2:
+            # The stance was checked on the map target; the fix says where the wheel really is
+            # relative to the feet, and the arm's good workspace is a few cm deep: stand up and
+            # step to the stance if the fix puts it out of tolerance.
+            d, a, _ = self._stance_error()
+            if d > STANCE_TOLERANCE[0] or a > STANCE_TOLERANCE[1]:
+                self.controller.go_to_posture("stand")
+                self._enter("stand_up")
+                self.feedback_message = (f"the standing fix puts the stance {d:.3f} m, {math.degrees(a):.1f} deg off: "
+                                         "standing up to step to it")
+                return Status.RUNNING
         self._new_grasp(fresh_reach=True)
         return Status.RUNNING
 
@@ -444,7 +497,8 @@ class TurnValveBehaviour(SkillBehaviour):
         if status is Status.RUNNING:
             return status
         o = self._grasp.outcome
-        self.grasps.append({"alpha_deg": math.degrees(self._alpha), "hand": o.hand_state, "tug_n": o.tug_force,
+        self.grasps.append({"alpha_deg": math.degrees(self._alpha), "source": self.source,
+                            "hand": o.hand_state, "tug_n": o.tug_force,
                             "contact_n": o.contact_force, "depth_mm": 1000 * o.depth_correction,
                             "ok": status is Status.SUCCESS})
         if status is Status.SUCCESS:
@@ -499,8 +553,11 @@ class TurnValveBehaviour(SkillBehaviour):
         return targets.get(self.params["target"]) if targets else None
 
     def _target_seen(self) -> float | None:
-        """When the valve target's newest detection's data was taken, if there is a target."""
-        seen = getattr(self._target(self.context.snapshot()), "last_seen", None)
+        """When the valve target's newest detection's data was taken (its standing fix's, when it
+        has one of this standing period), if there is a target."""
+        target = self._target(self.context.snapshot())
+        fix = self._fix(target)
+        seen = fix.stamp if fix is not None else getattr(target, "last_seen", None)
         return float(seen) if seen is not None else None
 
     def _begin_stroke(self, T_start: np.ndarray | None = None) -> Status:

@@ -5,8 +5,10 @@
 * :class:`MapBuilder` - the accumulated map (§4.6): places each lidar scan with the base pose at its
   stamp, filters the robot and the carried object out, integrates once per lidar revolution and
   writes ``map`` (and ``planes`` when a detection finishes).
+* :class:`StandingCloudBuilder` - while the robot stands still, the newest lidar revolutions in the
+  controller's gait frame, with no localization in the chain; writes ``standing_cloud``.
 
-Both keep their accumulated state across a crash through ``state_dict``/``load_state_dict``
+The first two keep their accumulated state across a crash through ``state_dict``/``load_state_dict``
 (``keizoku.world_model.checkpoint``). After a resume the backend's clock may restart, so both
 forget the *last stamp* they saw (not the state): the thermal node integrates no time across the
 gap, and the map builder's stamp gate starts afresh.
@@ -17,6 +19,7 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import math
+from collections import deque
 from typing import Any, Mapping
 
 import numpy as np
@@ -28,7 +31,7 @@ from keizoku.world_model.mapping import (
     detect_planes, invert_transform, place_batch)
 from keizoku.world_model.store import WorldModel
 from keizoku.world_model.thermal import ThermalEstimator, ThermalParams, load_thermal_params
-from keizoku.world_model.types import CarriedObject, JointState, PoseEstimate, ThermalState
+from keizoku.world_model.types import CarriedObject, JointState, PoseEstimate, StandingCloud, ThermalState
 
 log = logging.getLogger(__name__)
 
@@ -369,3 +372,123 @@ class MapBuilder(Estimator):
         self._pending, self._batch = [], []
         self._batch_spin, self._batch_start = 0.0, None
         self._next_planes = -math.inf
+
+
+class StandingCloudBuilder(Estimator):
+    """While the robot stands still: its newest lidar revolutions in the gait frame (``standing_cloud``).
+
+    The accumulated map places every scan with the fused pose, so a target recognised on it
+    carries that pose's error at each scan and, read back into the controller's frame, the
+    difference between the pose then and now (door_carry_valve seed 0: the particle filter's yaw
+    moved 1.8 deg while the robot stood at the valve, the SLAM correction 0.75 deg when the arm
+    rose, and the valve came 4.6 cm from where it was relative to the robot: a missed rim). While
+    the feet stay planted the controller's gait frame does not move against the world, so scans
+    placed with their joints' forward kinematics on the base pose of their tick are
+    consistent with each other and with where the hands go, whatever the localization does. The
+    base pose is the controller's measured one, anchored at the soles through the encoders as its
+    measured palm pose is (:meth:`base_pose`), so the cloud and the hand share one kinematic chain.
+
+    Standing still means the feet: double support and no footsteps left. The base may move over
+    them (a crouch, the balance shifting under a reaching arm): each scan has its own base pose.
+    When the robot walks the cloud starts afresh. Every full lidar revolution the newest
+    ``revolutions`` (2) are written as a :class:`~keizoku.world_model.types.StandingCloud`; the
+    robot's body and the carried object are filtered out as in the map (:func:`place_batch`).
+
+    Args:
+        revolutions: revolutions kept.
+        kinematics: the robot's kinematics (default: the project URDF).
+        self_margin: self-filter inflation [m] (the map's default).
+    """
+
+    name = "standing_cloud"
+    period = 0.0
+
+    def __init__(self, revolutions: int = 2, kinematics: RobotKinematics | None = None,
+                 self_margin: float | None = None):
+        if revolutions < 1:
+            raise ValueError(f"revolutions must be >= 1, got {revolutions}")
+        self.revolutions = int(revolutions)
+        self.kin = kinematics or RobotKinematics()
+        self.self_margin = MapParams().self_margin if self_margin is None else float(self_margin)
+        self._order_key: tuple[str, ...] | None = None
+        self._order: np.ndarray | None = None
+        self._reset()
+
+    def _reset(self) -> None:
+        self.since: float | None = None
+        self._batch: list[tuple[LidarScan, np.ndarray, np.ndarray, CarriedObject | None]] = []
+        self._spin = 0.0
+        self._last_spin: float | None = None
+        self._last_stamp = -math.inf
+        self._revs: deque[np.ndarray] = deque(maxlen=self.revolutions)
+        self.latest: StandingCloud | None = None
+
+    @staticmethod
+    def standing_still(control: ControlInput | None) -> bool:
+        """The test for "the feet stay where they are" (see the class docstring)."""
+        if control is None or getattr(control, "support", None) != "both":
+            return False
+        return not getattr(control, "remaining_footsteps", 0) and getattr(control, "target_base_pose", None) is not None
+
+    @staticmethod
+    def base_pose(control: ControlInput) -> np.ndarray:
+        """The base pose (4x4, gait frame) to place this tick's scans with: the controller's
+        measured one (forward kinematics from the planted soles, IMU tilt) when it has one, else
+        the commanded ``target_base_pose``."""
+        T = np.array(control.target_base_pose, dtype=float)
+        measured = getattr(control, "measured", None)
+        if getattr(measured, "base_position", None) is not None:
+            T[:3, :3] = measured.base_rotation
+            T[:3, 3] = measured.base_position
+        return T
+
+    def update(self, frame: SensorFrame, control: ControlInput | None, world: WorldModel) -> None:
+        if not self.standing_still(control):
+            if self.since is not None:
+                self._reset()
+            return
+        if not frame.lidar:
+            return
+        if frame.joint_names is not self._order_key and frame.joint_names != self._order_key:
+            self._order = _reorder(frame.joint_names, self.kin.joint_names)
+            self._order_key = frame.joint_names
+        q = np.array(frame.q if self._order is None else frame.q[self._order], dtype=float)
+        if not np.all(np.isfinite(q)):
+            return  # a bad joint reading places nothing (the thermal node says so)
+        T = self.base_pose(control)
+        carried = world.value("carried_object")
+        for scan in frame.lidar:
+            stamp = float(scan.stamp)
+            if not stamp > self._last_stamp:
+                continue
+            self._last_stamp = stamp
+            if self.since is None:
+                self.since = stamp
+            if self._last_spin is not None:
+                self._spin += abs((scan.spin_angle - self._last_spin + math.pi) % (2 * math.pi) - math.pi)
+            self._last_spin = scan.spin_angle
+            self._batch.append((scan, q, T, carried))
+        if self._spin >= 2 * math.pi - 1e-9:
+            self._flush(world)
+
+    def _flush(self, world: WorldModel) -> None:
+        batch, self._batch, self._spin = self._batch, [], 0.0
+        groups: dict[tuple, list] = {}
+        for item in batch:  # scans of another beam table or range limits go in their own group
+            sc = item[0]
+            groups.setdefault((len(sc.angles), float(sc.range_min), float(sc.range_max)), []).append(item)
+        parts = []
+        for items in groups.values():
+            carried = [it[3] for it in items]
+            pts, _, _ = place_batch([it[0] for it in items], np.stack([it[1] for it in items]),
+                                    np.stack([it[2] for it in items]), self.kin, self.self_margin,
+                                    carried if any(c is not None for c in carried) else None)
+            parts.append(pts)
+        self._revs.append(np.concatenate(parts) if len(parts) > 1 else parts[0])
+        stamp = float(batch[-1][0].stamp)
+        self.latest = StandingCloud(points=np.concatenate(list(self._revs)), since=self.since, stamp=stamp,
+                                    revolutions=len(self._revs), base_pose=batch[-1][2])
+        world.write("standing_cloud", self.latest, stamp)
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self._reset()  # a resumed robot may have moved: nothing carries over

@@ -30,6 +30,7 @@ KEYS: dict[str, str] = {
     "map": "AccumulatedMap: voxel cloud, heightmap, planes, collision map (odometry-origin frame)",
     "planes": "tuple of Plane detected on the accumulated cloud",
     "targets": "Mapping target id -> Target (type, pose, covariance, last seen, detection count)",
+    "standing_cloud": "StandingCloud: the newest lidar revolutions in the gait frame while the robot stands still",
     "carried_object": "CarriedObject or None",
     "control": "ControlSummary: controller state, support, target velocity and waist height",
 }

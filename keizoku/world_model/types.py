@@ -160,6 +160,45 @@ class PoseEstimate:
 
 
 @dataclass(frozen=True)
+class StandingFix:
+    """A target in the controller's gait frame, from sensor data taken while the robot stood still.
+
+    No localization is in its chain (the sensor's forward kinematics on the commanded base pose of
+    each measurement): it is exact relative to the robot for as long as the robot has not walked
+    since ``since``, whatever the map frame's error. Manipulation reads it for its last metres.
+
+    Attributes:
+        pose: (6,) the object frame in the gait frame.
+        cov: (6, 6) covariance of ``pose``.
+        since: when the standing period the data came from began [s].
+        stamp: time of the newest data in it [s].
+        detections: how many detections of that standing period were fused into it.
+    """
+
+    _world_frozen: ClassVar[bool] = True
+
+    pose: np.ndarray
+    cov: np.ndarray
+    since: float
+    stamp: float
+    detections: int = 1
+
+    def __post_init__(self) -> None:
+        _set(self, "pose", _ro(self.pose, (6,)))
+        _set(self, "cov", _ro(self.cov, (6, 6)))
+        _set(self, "since", float(self.since))
+        _set(self, "stamp", float(self.stamp))
+        _set(self, "detections", int(self.detections))
+
+    def matrix(self) -> np.ndarray:
+        return pose6_to_matrix(self.pose)
+
+    def covers(self, t: float) -> bool:
+        """True if the robot stood still from ``since`` through ``t`` as far as this fix knows."""
+        return self.since <= t <= self.stamp
+
+
+@dataclass(frozen=True)
 class Target:
     """A recognised object (world key ``targets``: id -> Target).
 
@@ -170,6 +209,8 @@ class Target:
         cov: (6, 6) covariance of ``pose``.
         last_seen: time of the newest detection [s].
         detections: how many detections were fused into it.
+        standing: the same object in the gait frame from the current or last standing period's
+            data, when its recogniser makes one (:class:`StandingFix`), else None.
     """
 
     _world_frozen: ClassVar[bool] = True  # arrays made read-only here (store.freeze skips it)
@@ -180,11 +221,14 @@ class Target:
     cov: np.ndarray
     last_seen: float
     detections: int = 1
+    standing: StandingFix | None = None
 
     def __post_init__(self) -> None:
         _set(self, "pose", _ro(self.pose, (6,)))
         _set(self, "cov", _ro(self.cov, (6, 6)))
         _set(self, "detections", int(self.detections))
+        if self.standing is not None and not isinstance(self.standing, StandingFix):
+            raise TypeError(f"Target.standing must be a StandingFix or None, got {type(self.standing).__name__}")
 
     def matrix(self) -> np.ndarray:
         return pose6_to_matrix(self.pose)
@@ -282,3 +326,38 @@ class CarriedObject:
     def __post_init__(self) -> None:
         _set(self, "size", _ro(self.size, (3,)))
         _set(self, "T_frame_object", _ro(self.T_frame_object, (4, 4)))
+
+
+@dataclass(frozen=True)
+class StandingCloud:
+    """Lidar returns in the controller's gait frame from the robot's current standing period
+    (world ``standing_cloud``; :class:`~keizoku.world_model.estimators.StandingCloudBuilder`).
+
+    Each scan is placed with the forward kinematics of its own joint angles on the commanded base
+    pose of its tick, with the robot's own body filtered out; no localization is involved.
+
+    Attributes:
+        points: (n, 3) returns of the newest ``revolutions`` lidar revolutions, gait frame [m].
+        since: when the standing period began (the first scan taken standing) [s].
+        stamp: the newest scan's stamp [s].
+        revolutions: how many revolutions ``points`` holds.
+        base_pose: (4, 4) commanded base pose (gait frame) at the newest scan.
+    """
+
+    _world_frozen: ClassVar[bool] = True
+
+    points: np.ndarray
+    since: float
+    stamp: float
+    revolutions: int
+    base_pose: np.ndarray
+
+    def __post_init__(self) -> None:
+        pts = _ro(self.points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"StandingCloud points must be (n, 3), got {pts.shape}")
+        _set(self, "points", pts)
+        _set(self, "since", float(self.since))
+        _set(self, "stamp", float(self.stamp))
+        _set(self, "revolutions", int(self.revolutions))
+        _set(self, "base_pose", _ro(self.base_pose, (4, 4)))

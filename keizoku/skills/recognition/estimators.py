@@ -32,6 +32,7 @@ track's gate; ``reset_after`` (3) consistent ones replace it.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -49,7 +50,7 @@ from keizoku.skills.recognition.fusion import TargetMap, TargetTrack
 from keizoku.skills.recognition.valve import ValveParams, detect_valve
 from keizoku.world_model.estimator import ControlInput, Estimator
 from keizoku.world_model.store import WorldModel
-from keizoku.world_model.types import PoseEstimate, matrix_to_pose6
+from keizoku.world_model.types import PoseEstimate, StandingCloud, StandingFix, matrix_to_pose6
 
 log = logging.getLogger(__name__)
 _WRITE_LOCK = threading.Lock()
@@ -146,6 +147,12 @@ class _CloudRecogniser(Estimator):
     window = 5
     #: Only voxels observed in the last ``recent_s`` seconds are searched (None: all of them).
     recent_s: float | None = None
+    #: Also detect on world ``standing_cloud`` within this horizontal distance of the robot [m],
+    #: giving the target a ``standing`` fix in the gait frame (None: no standing fix).
+    standing_range: float | None = None
+    #: A standing detection farther than this from the map target (through the current pose) is
+    #: not taken for the same object [m].
+    standing_gate: float = 0.20
 
     def __init__(self, period: float | None = None):
         if period is not None:
@@ -157,6 +164,9 @@ class _CloudRecogniser(Estimator):
         self.last_detection: Any = None
         self.last_error: str | None = None
         self.region: SearchRegion | None = None  # None: the whole map
+        self.standing_tracks: dict[str, TargetTrack] = {}  # id -> this standing period's detections
+        self.fixes: dict[str, StandingFix] = {}
+        self._standing_stamp = -math.inf
 
     def _detect(self, points: np.ndarray,
                 viewpoint: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, str]] | None:
@@ -166,6 +176,53 @@ class _CloudRecogniser(Estimator):
     def update(self, frame: SensorFrame, control: ControlInput | None, world: WorldModel) -> None:
         if not self.enabled:
             return
+        self._update_map(control, world)
+        if self.standing_range is not None:
+            self._update_standing(control, world)
+
+    def _published(self, tid: str) -> Any:
+        """The track's fused target with this recogniser's standing fix of it, if any."""
+        tgt = self.tracks[tid].target() if tid in self.tracks else None
+        fix = self.fixes.get(tid)
+        return tgt if tgt is None or fix is None else dataclasses.replace(tgt, standing=fix)
+
+    def _update_standing(self, control: ControlInput | None, world: WorldModel) -> None:
+        """Detect on the standing cloud (gait frame) and attach the result to the map target."""
+        sc = world.value("standing_cloud")
+        if not isinstance(sc, StandingCloud) or not sc.stamp > self._standing_stamp:
+            return
+        self._standing_stamp = sc.stamp
+        base = map_from_base(world, control)
+        if base is None or not self.tracks:
+            return  # nothing recognised on the map yet: nothing to say which ring is the target
+        vp = sc.base_pose[:3, 3]
+        pts = sc.points[np.hypot(sc.points[:, 0] - vp[0], sc.points[:, 1] - vp[1]) <= self.standing_range]
+        try:
+            found = self._detect(pts, vp)
+        except ValueError:
+            return
+        if not found:
+            return
+        T_map_gait = base[0] @ np.linalg.inv(sc.base_pose)
+        out = {}
+        for tid, (T, cov, typ) in found.items():
+            ref = self.tracks.get(tid)
+            ref = ref.target() if ref is not None else None
+            if ref is None or np.linalg.norm((T_map_gait @ T)[:3, 3] - ref.pose[:3]) > self.standing_gate:
+                continue
+            track = self.standing_tracks.get(tid)
+            old = self.fixes.get(tid)
+            if track is None or old is None or old.since != sc.since:
+                track = self.standing_tracks[tid] = TargetTrack(tid, typ, window=self.window)
+            track.add(sc.stamp, matrix_to_pose6(T), cov)
+            fused = track.target()
+            self.fixes[tid] = StandingFix(pose=fused.pose, cov=fused.cov, since=sc.since, stamp=sc.stamp,
+                                          detections=fused.detections)
+            out[tid] = self._published(tid)
+        if out:
+            write_targets(world, out, sc.stamp)
+
+    def _update_map(self, control: ControlInput | None, world: WorldModel) -> None:
         m = world.value("map")
         if m is None or not m.stamp > self._map_stamp:
             return
@@ -198,7 +255,7 @@ class _CloudRecogniser(Estimator):
             track = self.tracks.setdefault(tid, TargetTrack(tid, typ, window=self.window))
             track.type = typ
             track.add(m.stamp, matrix_to_pose6(Tm), _rotate_cov(T_mo[:3, :3], cov))
-            tgt = track.target()
+            tgt = self._published(tid)
             if tgt is not None:
                 out[tid] = tgt
         if out:
@@ -269,6 +326,9 @@ class ValveRecogniser(_CloudRecogniser):
     # accumulated cloud (a SLAM correction that jumped going through the door) and the wheel lost
     # in it; 10 s of the spinning lidar within a few metres cover the wheel densely.
     recent_s = 10.0
+    # The rim grasp needs the wheel within 2 cm of where the hand goes: at the stance the wheel is
+    # also found on the standing cloud (no localization in its chain; see StandingCloudBuilder).
+    standing_range = 2.0
 
     def __init__(self, params: ValveParams | None = None, period: float | None = None):
         super().__init__(period)

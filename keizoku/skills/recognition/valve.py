@@ -14,8 +14,9 @@ parameters. Steps:
    stem along the axis pulled the first one) and the circle again. Accepted when the ring is
    covered all round (``min_sectors`` of 12), thin (``max_ring_rms``), open (few points inside the
    rim apart from the hub and spokes) and its axis near horizontal (``max_axis_tilt``).
-5. **Centre**: the laser sees the rim tube's front; the centre line lies ``VALVE_TUBE * pi / 4``
-   (the mean depth of a cylinder's visible half) behind the fitted ring.
+5. **Centre**: the laser sees the rim tube's near half, whose mean lies ``VALVE_TUBE * pi / 4``
+   from the tube's centre line toward the sensor; each ring return is moved back along its view
+   direction (across the tube) and the circle refitted (:func:`_centre_line`).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ class ValveDetection:
 
     Attributes:
         T_valve: 4x4 pose of the ``valve`` target (x = axis into the wall, z up).
-        radius: fitted rim radius [m].
+        radius: fitted radius of the rim tube's centre line [m].
         cov: 6x6 covariance of ``T_valve``.
         ring_points: inliers of the circle.
     """
@@ -78,6 +79,31 @@ def _basis(n: np.ndarray) -> np.ndarray:
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
     return np.stack([e1, np.cross(n, e1)])
+
+
+def _centre_line(ring: np.ndarray, centre: np.ndarray, axis: np.ndarray, B: np.ndarray, vp: np.ndarray,
+                 origin: np.ndarray, cc: np.ndarray, r: float) -> tuple[np.ndarray, float]:
+    """The rim's centre-line circle from the returns on its tube's visible surface: (centre, radius).
+
+    The laser sees the half of the tube facing it, whose mean lies ``VALVE_TUBE * pi / 4`` from the
+    tube's centre line toward the sensor, across the tube (perpendicular to the rim's tangent).
+    Seen from above (the head is 0.4-0.6 m above the wheel at the valve stance), that offset has a
+    radial part that grows at the rim's top and shrinks at its bottom, which raises a circle fitted
+    to the surface by ``VALVE_TUBE * pi / 4 * sin(elevation)``: 6-10 mm at the stance, measured
+    as the valve target's z bias before this correction. Each return is moved back onto the
+    centre line along its own view direction and the circle and depth refitted.
+    """
+    radial = ring - centre
+    radial -= np.outer(radial @ axis, axis)
+    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    tangent = np.cross(axis, radial)
+    view = ring - vp
+    view -= tangent * np.einsum("ij,ij->i", view, tangent)[:, None]
+    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
+    line = ring + (M.VALVE_TUBE * math.pi / 4) * view
+    cc2, r2 = refine_circle((line - origin) @ B.T, cc, r)
+    depth = float(np.mean((line - origin) @ axis))
+    return origin + cc2 @ B + depth * axis, float(r2)
 
 
 def detect_valve(points: np.ndarray, viewpoint: np.ndarray,
@@ -169,7 +195,7 @@ def _ring(c: np.ndarray, vp: np.ndarray, params: ValveParams, rng: np.random.Gen
     axis = n if n @ (centroid - vp) > 0 else -n  # into the wall: away from the robot
     if abs(math.asin(max(-1.0, min(1.0, axis[2])))) > params.max_axis_tilt:
         return None
-    centre = centroid + cc @ B + axis * (M.VALVE_TUBE * math.pi / 4)
+    centre, r_line = _centre_line(c[inl], centroid + cc @ B, axis, B, vp, centroid, cc, r)
     T = M.frame_from_x(axis, centre)
     # Covariance: centre from the circle fit over the ring (sigma / sqrt(n / 2) in the plane),
     # axis from the ring's flatness over its radius.
@@ -182,5 +208,5 @@ def _ring(c: np.ndarray, vp: np.ndarray, params: ValveParams, rng: np.random.Gen
     cov[:3, :3] = R @ np.diag([s_ax ** 2, s_in ** 2, s_in ** 2]) @ R.T
     cov[3, 3] = 0.01 ** 2
     cov[4, 4] = cov[5, 5] = s_ang ** 2
-    return ValveDetection(T_valve=T, radius=float(r), cov=cov, ring_points=n_ring,
+    return ValveDetection(T_valve=T, radius=r_line, cov=cov, ring_points=n_ring,
                           info={"sectors": int(sectors), "ring_rms": ring_rms, "inner": int(inner), "cluster": len(c)})
