@@ -28,6 +28,7 @@ TABLE_HINT = (4.5, 1.35, 0.8)  # the table with the box, left of the path beyond
 BOX_APPROACH = (4.5, 0.55, math.pi / 2)
 PLACES = {"place_table": (9.4, -1.35, 0.75)}  # where the box may go (centre of the surface, height)
 PLACE_STANDOFF = 0.55  # m from the place point to the stance, facing it
+PLACE_BACKOFF = 0.5  # m the carry's goal stance may move back when blocked (see place_box)
 VALVE_HINT = (12.0, 0.0, 1.1)  # the valve on the far wall
 VALVE_APPROACH_DISTANCE = 1.5  # m: the first stance goal toward the valve hint
 VALVE_APPROACH_YAW_TOLERANCE = math.radians(5.0)  # turn_valve refines the stance (see ``valve``)
@@ -77,7 +78,10 @@ def place_box(ctx: Any, place: str = "place_table") -> py_trees.behaviour.Behavi
         raise ValueError(f"unknown place {place!r}; known: {', '.join(PLACES)}")
     x, y, h = PLACES[place]
     stance = place_stance(place)
-    return _seq(f"place_box_{place}", ctx.skill("walk", name="carry_over_step", goal=stance),
+    # The place skill walks in itself (up to 1.5 m), so the carry may stop well short of its
+    # stance: door_carry_valve seed 1 found the stance and the 0.25 m behind it blocked by a few
+    # voxels in front of the table (a 0.35 m back-off planned).
+    return _seq(f"place_box_{place}", ctx.skill("walk", name="carry_over_step", goal=stance, backoff=PLACE_BACKOFF),
                 ctx.skill("place", name="place", at=(x, y, stance[2]), height=h))
 
 
