@@ -14,6 +14,12 @@
   frame's measured joints (as visual odometry does, Eq. 4.1). While world ``carried_object``
   is set the box is in the robot's hands and is not re-recognised.
 
+:class:`ValveRecogniser` also searches world ``standing_cloud`` (the lidar revolutions since the
+feet last moved, in the controller's gait frame, placed without localization) when the robot is
+within ``standing_range`` of the valve target, and attaches what it finds there to the target as
+its ``standing`` fix (:class:`~keizoku.world_model.types.StandingFix`; gated against the map target,
+fused over the standing period): where the wheel is relative to the feet, for the grasp.
+
 Each keeps one :class:`~keizoku.skills.recognition.fusion.TargetTrack` per target id and writes
 the fused ``Target`` (pose, covariance, last seen = the data's stamp, detection count) into the
 world's ``targets`` mapping (read, replace its own ids, write back; the package's writers share a
@@ -167,6 +173,7 @@ class _CloudRecogniser(Estimator):
         self.standing_tracks: dict[str, TargetTrack] = {}  # id -> this standing period's detections
         self.fixes: dict[str, StandingFix] = {}
         self._standing_stamp = -math.inf
+        self.last_standing_detection: Any = None
 
     def _detect(self, points: np.ndarray,
                 viewpoint: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, str]] | None:
@@ -193,14 +200,19 @@ class _CloudRecogniser(Estimator):
             return
         self._standing_stamp = sc.stamp
         base = map_from_base(world, control)
-        if base is None or not self.tracks:
-            return  # nothing recognised on the map yet: nothing to say which ring is the target
+        near = [t for t in (tr.target() for tr in self.tracks.values()) if t is not None and base is not None
+                and math.dist(t.pose[:2], base[0][:2, 3]) <= self.standing_range]
+        if not near:
+            return  # nothing recognised on the map within reach: nothing to say which object is the target
         vp = sc.base_pose[:3, 3]
         pts = sc.points[np.hypot(sc.points[:, 0] - vp[0], sc.points[:, 1] - vp[1]) <= self.standing_range]
+        kept = self.last_detection  # last_detection stays the map's
         try:
             found = self._detect(pts, vp)
         except ValueError:
             return
+        finally:
+            self.last_standing_detection, self.last_detection = self.last_detection, kept
         if not found:
             return
         T_map_gait = base[0] @ np.linalg.inv(sc.base_pose)
