@@ -420,6 +420,17 @@ class PickUpBehaviour(_CarryBehaviour):
         T = self.gait_from_map() @ _upright_pose(x, y, z, yaw)
         return T, seen
 
+    def _refresh_box(self) -> None:
+        """Take the box target again, if a detection newer than the one held has come.
+
+        The gait-frame box is kept otherwise: re-read through the fused pose, the same map-frame
+        detection moves with the pose's own changes (door_carry_valve seed 8: 2 cm between the
+        pre-grasp and the alignment with no new detection, and both palms closed 2.0-2.2 cm from
+        the grasp frames, past the 2 cm a grasp engages within)."""
+        got = self._box_in_gait()
+        if got is not None and (self._T_box is None or got[1] > self._target_seen):
+            self._T_box, self._target_seen = got
+
     def _grasp_stance(self, T_box: np.ndarray) -> tuple[float, float, float]:
         yaw_box = math.atan2(T_box[1, 0], T_box[0, 0])
         face = wrap_angle(yaw_box + math.pi / 2)
@@ -496,9 +507,7 @@ class PickUpBehaviour(_CarryBehaviour):
 
         elif phase == "walk_in":
             if self.entering():
-                got = self._box_in_gait()
-                if got is not None:
-                    self._T_box, self._target_seen = got
+                self._refresh_box()
                 self.attempts += 1
                 if self.walk_to(self._grasp_stance(self._T_box)):
                     self.feedback_message = "walking in to the grasp stance"
@@ -507,9 +516,7 @@ class PickUpBehaviour(_CarryBehaviour):
 
         elif phase == "pregrasp":
             if self.entering():
-                got = self._box_in_gait()  # the freshest recognition, now that the robot stands
-                if got is not None:
-                    self._T_box, self._target_seen = got
+                self._refresh_box()  # a fresher recognition, now that the robot stands
                 self.elbows_out(True)
                 self.move_hands(palm_targets(self._T_box, inward=-PREGRASP_GAP, toe_in=TOE_IN), 1.5)
                 self.feedback_message = "palms outside the box faces"
@@ -524,9 +531,7 @@ class PickUpBehaviour(_CarryBehaviour):
             if self.entering() or (self.in_phase() >= 0.7 and not self._aligned_twice):
                 if self.in_phase() < 0.05:
                     self._aligned_twice = False
-                    got = self._box_in_gait()
-                    if got is not None:
-                        self._T_box, self._target_seen = got
+                    self._refresh_box()
                 else:
                     self._aligned_twice = True
                 goal = palm_targets(self._T_box, inward=-PREGRASP_GAP, toe_in=TOE_IN)
